@@ -1,0 +1,145 @@
+"""Command line: ``python -m torch_affinity {gather,example} ...`` (contract in DESIGN.md section 6)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import zipfile
+
+import numpy as np
+import torch
+
+from .envmap import EnvironmentMap
+from .gather import check_points, gather_irradiance
+from .samplers import CosineSampler, EnvironmentSampler, MixtureSampler, PowerMISSampler
+from .scene import DEFAULT_RAY_EPSILON, Scene
+
+BASE_SAMPLERS = ("env", "cosine", "mis")
+
+
+def make_base_sampler(name: str, env: EnvironmentMap, mis_fraction: float = 0.5):
+    """The base sampler ``env``, ``cosine`` or ``mis`` (one-sample mixture) for a map."""
+    if name == "env":
+        return EnvironmentSampler(env)
+    if name == "cosine":
+        return CosineSampler(env)
+    if name == "mis":
+        return MixtureSampler(EnvironmentSampler(env), CosineSampler(env), mis_fraction)
+    if name == "mis-power":
+        return PowerMISSampler(EnvironmentSampler(env), CosineSampler(env))
+    raise ValueError(f"unknown sampler {name!r}")
+
+
+def load_points(path: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Read ``positions`` and ``normals`` (P, 3) from an ``.npz`` file and validate them."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"points file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [k for k in ("positions", "normals") if k not in data.files]
+            if missing:
+                raise ValueError(f"{path} lacks array(s) {', '.join(missing)} (has: {', '.join(data.files) or 'none'})")
+            positions, normals = data["positions"], data["normals"]
+    except (zipfile.BadZipFile, OSError) as err:
+        raise ValueError(f"{path} is not a readable .npz file: {err}") from None
+    try:
+        return check_points(torch.from_numpy(np.asarray(positions)), torch.from_numpy(np.asarray(normals)))
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"{path}: {err}") from None
+
+
+def save_npz_atomic(path: str, **arrays: np.ndarray) -> None:
+    """Write an ``.npz`` to a temporary file beside ``path`` and rename it into place."""
+    directory = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=directory)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _add_gather(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("gather", help="estimate irradiance at shading points", description="Estimate irradiance at the shading points of POINTS.npz.")
+    p.add_argument("--env", required=True, help="RGB equirectangular OpenEXR environment map")
+    p.add_argument("--mesh", help="occluder mesh (.ply, .obj, .glb); omit for no occluders")
+    p.add_argument("--points", required=True, help=".npz with positions (P,3) and normals (P,3)")
+    p.add_argument("--sampler", required=True, choices=(*BASE_SAMPLERS, "mis-power"), help="direction sampler")
+    p.add_argument("--rays", required=True, type=int, help="candidates per point")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random number (default 0)")
+    p.add_argument("--out", required=True, help="output .npz (written atomically)")
+    p.add_argument("--sequence", choices=("halton", "random"), default="halton", help="direction numbers (default halton)")
+    p.add_argument("--mis-fraction", type=float, default=0.5, help="probability of the environment technique in 'mis' (default 0.5)")
+    p.add_argument("--env-up", choices=("z", "y"), default="z", help="world axis the map's top row faces (default z)")
+    p.add_argument("--env-rotate", type=float, default=0.0, help="rotation of the map about its up axis, degrees")
+    p.add_argument("--ray-epsilon", type=float, default=DEFAULT_RAY_EPSILON, help="relative ray-origin offset")
+    p.add_argument("--threads", type=int, default=None, help="ray-tracing threads (default: all cores)")
+
+
+def _run_gather(args: argparse.Namespace) -> int:
+    if args.rays < 1:
+        raise ValueError(f"--rays must be at least 1, got {args.rays}")
+    if not os.path.isdir(os.path.dirname(os.path.abspath(args.out))):
+        raise FileNotFoundError(f"output directory does not exist: {os.path.dirname(os.path.abspath(args.out))}")
+    env = EnvironmentMap.from_exr(args.env, args.env_up, args.env_rotate)
+    positions, normals = load_points(args.points)
+    scene = Scene.from_file(args.mesh, threads=args.threads) if args.mesh else None
+    sampler = make_base_sampler(args.sampler, env, args.mis_fraction)
+    result = gather_irradiance(scene, positions, normals, sampler, args.rays, seed=args.seed, sequence=args.sequence, ray_epsilon=args.ray_epsilon)
+    save_npz_atomic(
+        args.out,
+        irradiance=result.irradiance.numpy(),
+        variance=result.variance.numpy(),
+        traced=result.traced.numpy(),
+        candidates=result.candidates.numpy(),
+        seconds=np.float64(result.seconds),
+    )
+    print(f"{len(positions)} points, {int(result.traced.sum())} rays traced of {int(result.candidates.sum())} candidates in {result.seconds:.3f} s -> {args.out}")
+    return 0
+
+
+def _add_example(sub: argparse._SubParsersAction) -> None:
+    from .scenes import BUILTIN_SCENES
+
+    p = sub.add_parser("example", help="write a built-in example scene", description="Write env.exr, scene.glb and points.npz of a generated scene to DIR.")
+    p.add_argument("dir", help="output directory (created)")
+    p.add_argument("--scene", choices=sorted(BUILTIN_SCENES), default="sphere_shadow", help="which scene (default sphere_shadow)")
+    p.add_argument("--points-per-side", type=int, default=16, help="shading points per side of the grid")
+
+
+def _run_example(args: argparse.Namespace) -> int:
+    import trimesh
+
+    from .exr import write_exr
+    from .scenes import BUILTIN_SCENES
+
+    built = BUILTIN_SCENES[args.scene](points_per_side=args.points_per_side)
+    os.makedirs(args.dir, exist_ok=True)
+    write_exr(os.path.join(args.dir, "env.exr"), {"RGB": built.env.radiance.numpy()})
+    trimesh.Scene(built.meshes).export(os.path.join(args.dir, "scene.glb"))
+    save_npz_atomic(os.path.join(args.dir, "points.npz"), positions=built.positions.numpy(), normals=built.normals.numpy())
+    print(f"wrote {args.scene}: {len(built.positions)} points, {sum(len(m.faces) for m in built.meshes)} triangles -> {args.dir}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m torch_affinity", description="Unbiased batched irradiance estimation with adaptive importance sampling.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_gather(sub)
+    _add_example(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0 ok, 1 bad input, 2 bad usage)."""
+    args = build_parser().parse_args(argv)
+    try:
+        return {"gather": _run_gather, "example": _run_example}[args.command](args)
+    except (ValueError, FileNotFoundError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1

@@ -1,0 +1,137 @@
+"""Equirectangular (lat-long) environment maps: validation, orientation and radiance lookup.
+
+Pixel (row i, col j) of an H x W map covers theta in [i pi/H, (i+1) pi/H] and
+phi in [j 2pi/W, (j+1) 2pi/W] of the *map frame*; row 0 is the top (+Z). Radiance is
+piecewise constant per pixel. The map frame is placed in the world by an explicit rotation
+(``to_world``); nothing is guessed from the file.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import torch
+
+from .warp import TWO_PI, direction_to_spherical
+
+LUMINANCE_WEIGHTS = (0.2126, 0.7152, 0.0722)
+"""Rec. 709 luminance of linear RGB."""
+
+
+def luminance(rgb: torch.Tensor) -> torch.Tensor:
+    """Rec. 709 luminance of (..., 3) linear RGB; returns (...)."""
+    w = torch.tensor(LUMINANCE_WEIGHTS, dtype=rgb.dtype, device=rgb.device)
+    return rgb @ w
+
+
+def rotation_to_world(up: str = "z", rotate_deg: float = 0.0) -> torch.Tensor:
+    """Rotation taking map-frame directions to world directions.
+
+    Args:
+        up: the world axis the map's top row faces: ``"z"`` (our convention, DESIGN.md 1)
+            or ``"y"`` (maps authored for +Y-up scenes, e.g. glTF; map +X stays world +X and
+            map +Y becomes world -Z).
+        rotate_deg: rotation of the map about its own up axis, applied first, in degrees
+            (counter-clockwise seen from above: a feature at phi moves to phi + rotate_deg).
+
+    Returns:
+        (3, 3) float64 rotation ``R`` with ``w_world = R @ w_map``.
+
+    Raises:
+        ValueError: for an unknown ``up``.
+    """
+    c, s = math.cos(math.radians(rotate_deg)), math.sin(math.radians(rotate_deg))
+    spin = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    if up == "z":
+        frame = torch.eye(3, dtype=torch.float64)
+    elif up == "y":
+        frame = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]], dtype=torch.float64)
+    else:
+        raise ValueError(f"unknown up axis {up!r}: expected 'z' or 'y'")
+    return frame @ spin
+
+
+def check_radiance(radiance: torch.Tensor, what: str = "environment map") -> None:
+    """Raise ``ValueError`` naming the first NaN, Inf or negative value of a (H, W, 3) map."""
+    if radiance.ndim != 3 or radiance.shape[2] != 3 or radiance.shape[0] < 1 or radiance.shape[1] < 1:
+        raise ValueError(f"{what} must have shape (H, W, 3), got {tuple(radiance.shape)}")
+    for bad, name in ((torch.isnan(radiance), "NaN"), (torch.isinf(radiance), "Inf"), (radiance < 0, "negative")):
+        if bool(bad.any()):
+            flat = int(torch.nonzero(bad.reshape(-1))[0])
+            i, rest = divmod(flat, radiance.shape[1] * 3)
+            j, ch = divmod(rest, 3)
+            value = float(radiance.reshape(-1)[flat])
+            raise ValueError(
+                f"{what} has {name} radiance {value} at row {i}, column {j}, channel {'RGB'[ch]}"
+            )
+
+
+class EnvironmentMap:
+    """An RGB lat-long environment map placed in the world by a rotation.
+
+    Args:
+        radiance: (H, W, 3) non-negative finite radiance (any float dtype; stored float32).
+        to_world: (3, 3) rotation from the map frame to the world (default identity);
+            see :func:`rotation_to_world`.
+
+    Raises:
+        ValueError: on a wrong shape, NaN, Inf or negative radiance (naming the first bad pixel),
+            or a ``to_world`` that is not a rotation.
+    """
+
+    def __init__(self, radiance: torch.Tensor | np.ndarray, to_world: torch.Tensor | None = None) -> None:
+        radiance = torch.as_tensor(radiance)
+        if not radiance.is_floating_point():
+            raise ValueError(f"environment map must hold floats, got {radiance.dtype}")
+        check_radiance(radiance)
+        self.radiance = radiance.to(torch.float32).contiguous()
+        self.height, self.width = int(radiance.shape[0]), int(radiance.shape[1])
+        R = torch.eye(3, dtype=torch.float64) if to_world is None else torch.as_tensor(to_world, dtype=torch.float64)
+        if R.shape != (3, 3) or not torch.allclose(R @ R.T, torch.eye(3, dtype=torch.float64), atol=1e-6) or float(torch.det(R)) < 0:
+            raise ValueError("to_world must be a (3, 3) proper rotation matrix")
+        self.to_world = R
+        self._flat_rgb = self.radiance.reshape(-1, 3)
+
+    @classmethod
+    def from_exr(cls, path: str | os.PathLike, up: str = "z", rotate_deg: float = 0.0) -> "EnvironmentMap":
+        """Load an RGB equirectangular OpenEXR file (see :func:`torch_affinity.exr.read_rgb_exr`).
+
+        Raises:
+            FileNotFoundError: the file does not exist.
+            ValueError: not an RGB EXR, or bad radiance (naming the first bad pixel).
+        """
+        from .exr import read_rgb_exr
+
+        rgb = read_rgb_exr(path)
+        try:
+            return cls(torch.from_numpy(rgb), rotation_to_world(up, rotate_deg))
+        except ValueError as err:
+            raise ValueError(f"{os.fspath(path)}: {err}") from None
+
+    @classmethod
+    def constant(cls, L: float | tuple[float, float, float], height: int = 8, width: int | None = None) -> "EnvironmentMap":
+        """A map of constant radiance ``L`` (a scalar or an RGB triple)."""
+        rgb = torch.tensor(L if isinstance(L, tuple) else (L, L, L), dtype=torch.float32)
+        return cls(rgb.expand(height, width or 2 * height, 3).clone())
+
+    @property
+    def is_black(self) -> bool:
+        """True when every pixel is zero: irradiance is then exactly zero."""
+        return not bool(self.radiance.any())
+
+    def to_map(self, wi: torch.Tensor) -> torch.Tensor:
+        """World directions (N, 3) to map-frame directions (N, 3), same dtype."""
+        return wi @ self.to_world.to(wi.dtype)
+
+    def pixel_index(self, wi: torch.Tensor) -> torch.Tensor:
+        """Flat pixel index ``row * W + col`` (N,) int64 of world directions (N, 3)."""
+        theta, phi = direction_to_spherical(self.to_map(wi))
+        row = (theta * (self.height / math.pi)).long().clamp_(0, self.height - 1)
+        col = (phi * (self.width / TWO_PI)).long().clamp_(0, self.width - 1)
+        return row * self.width + col
+
+    def eval(self, wi: torch.Tensor) -> torch.Tensor:
+        """Unoccluded radiance (N, 3) float32 arriving from world directions ``wi`` (N, 3)."""
+        return self._flat_rgb[self.pixel_index(wi)]

@@ -1,0 +1,183 @@
+"""Batched irradiance gathering at many shading points with a base direction sampler."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+
+from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
+from .sequences import make_sequence
+
+
+@dataclass
+class GatherResult:
+    """Per-point irradiance estimates.
+
+    Attributes:
+        irradiance: (P, 3) float64 estimate of E per RGB channel.
+        variance: (P, 3) float64 estimated variance of each estimate (sample variance of the
+            candidates' values / candidates; ``inf`` with a single candidate). With Halton
+            numbers this is the conservative i.i.d. formula.
+        traced: (P,) int64 rays traced (candidates inside the BSDF support, all rays of the
+            candidate for multi-ray estimators).
+        candidates: (P,) int64 candidates drawn.
+        seconds: wall time of the gather.
+    """
+
+    irradiance: torch.Tensor
+    variance: torch.Tensor
+    traced: torch.Tensor
+    candidates: torch.Tensor
+    seconds: float
+
+
+def check_points(positions: torch.Tensor, normals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Validate shading points; return float64 positions and unit normals.
+
+    Args:
+        positions: (P, 3) points; normals: (P, 3) normals (normalised here).
+
+    Raises:
+        ValueError: wrong shapes, non-finite values or a (near) zero-length normal, naming the
+            first bad point.
+    """
+    positions, normals = torch.as_tensor(positions), torch.as_tensor(normals)
+    for name, t in (("positions", positions), ("normals", normals)):
+        if t.ndim != 2 or t.shape[1] != 3:
+            raise ValueError(f"{name} must have shape (P, 3), got {tuple(t.shape)}")
+        if not t.is_floating_point():
+            raise ValueError(f"{name} must be floating point, got {t.dtype}")
+    if positions.shape[0] != normals.shape[0]:
+        raise ValueError(f"positions and normals differ in length: {positions.shape[0]} vs {normals.shape[0]}")
+    positions, normals = positions.to(torch.float64), normals.to(torch.float64)
+    for name, t in (("positions", positions), ("normals", normals)):
+        bad = ~torch.isfinite(t).all(1)
+        if bool(bad.any()):
+            i = int(torch.nonzero(bad)[0])
+            raise ValueError(f"{name}[{i}] is not finite: {t[i].tolist()}")
+    length = normals.norm(dim=1)
+    bad = length < 1e-12
+    if bool(bad.any()):
+        i = int(torch.nonzero(bad)[0])
+        raise ValueError(f"normals[{i}] has zero length: {normals[i].tolist()}")
+    return positions, normals / length[:, None]
+
+
+class _Moments:
+    """Per-point float64 sums of candidate values, shifted by the first value for stability.
+
+    The shift makes the variance of a constant integrand exactly zero and avoids cancellation.
+    """
+
+    def __init__(self, n_points: int) -> None:
+        self.shift = torch.zeros(n_points, 3, dtype=torch.float64)
+        self.sum = torch.zeros(n_points, 3, dtype=torch.float64)
+        self.sum_sq = torch.zeros(n_points, 3, dtype=torch.float64)
+        self.count = torch.zeros(n_points, dtype=torch.int64)
+
+    def add(self, rows: torch.Tensor, values: torch.Tensor) -> None:
+        """Add (R, K, 3) candidate values of points ``rows`` (R,) (first call sets the shift)."""
+        first = self.count[rows] == 0
+        self.shift[rows] = torch.where(first[:, None], values[:, 0], self.shift[rows])
+        d = values - self.shift[rows][:, None]
+        self.sum[rows] += d.sum(1)
+        self.sum_sq[rows] += (d * d).sum(1)
+        self.count[rows] += values.shape[1]
+
+    def mean_and_variance(self, divisor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Estimate ``sum / divisor`` (default: the count) and the variance of that mean."""
+        m = self.count.to(torch.float64)[:, None]
+        div = m if divisor is None else divisor.to(torch.float64)[:, None]
+        mean = torch.where(div > 0, (self.shift * m + self.sum) / div.clamp_min(1), torch.zeros_like(self.sum))
+        centred = (self.sum_sq - self.sum * self.sum / m.clamp_min(1)).clamp_min(0.0)
+        var = torch.where(m > 1, centred / (m - 1).clamp_min(1) / div.clamp_min(1), torch.full_like(self.sum, float("inf")))
+        return mean, var
+
+
+def gather_irradiance(
+    scene: Scene | None,
+    positions: torch.Tensor,
+    normals: torch.Tensor,
+    sampler,
+    rays: int,
+    *,
+    seed: int = 0,
+    sequence: str = "halton",
+    ray_epsilon: float = DEFAULT_RAY_EPSILON,
+    tile_rays: int = 1 << 20,
+) -> GatherResult:
+    """Estimate irradiance at P points with ``rays`` candidates each, drawn from a base sampler.
+
+    Candidate i of a point draws ``wi ~ p`` and contributes ``Y_i = L(wi) V(wi) cos / p``
+    (``weight`` of the sample record); candidates outside the BSDF support (``weight == 0``)
+    contribute 0 and are counted but never traced. The estimate ``sum Y_i / rays`` is
+    **unbiased**: every ``Y_i`` has expectation E because each direction is marginally
+    distributed as ``p`` (pseudo-random, or Halton shifted by a uniform random offset per point).
+    Points are processed in tiles of about ``tile_rays`` rays to bound memory; sums are float64.
+
+    Args:
+        scene: occluders, or ``None`` for none.
+        positions: (P, 3) shading points.
+        normals: (P, 3) normals (normalised here).
+        sampler: a base sampler (``sample``/``pdf``, ``dims``, ``rays_per_candidate``).
+        rays: candidates per point.
+        seed: seed of every random number used.
+        sequence: ``"halton"`` or ``"random"``.
+        ray_epsilon: relative ray-origin offset (see :func:`~torch_affinity.scene.offset_origins`).
+        tile_rays: rays per tile.
+
+    Returns:
+        A :class:`GatherResult`.
+
+    Raises:
+        ValueError: bad points (see :func:`check_points`) or ``rays < 1``.
+    """
+    positions, normals = check_points(positions, normals)
+    if rays < 1:
+        raise ValueError(f"rays must be at least 1, got {rays}")
+    start_time = time.perf_counter()
+    P, M, S = positions.shape[0], int(rays), sampler.rays_per_candidate
+    seq = make_sequence(sequence, sampler.dims, seed)
+    origins = offset_origins(positions, normals, ray_epsilon)
+    moments = _Moments(P)
+    traced = torch.zeros(P, dtype=torch.int64)
+    tile = max(1, tile_rays // (M * S))
+    for p0 in range(0, P, tile):
+        rows = torch.arange(p0, min(P, p0 + tile))
+        u = seq.sample(rows, torch.zeros_like(rows), M).reshape(-1, sampler.dims)  # (R*M, dims)
+        n = normals[rows].repeat_interleave(M, 0)  # (R*M, 3)
+        rec = sampler.sample(u, n)  # R*M*S rays
+        values = trace_values(scene, origins[rows].repeat_interleave(M * S, 0), rec.wi, rec.Le, rec.weight)
+        moments.add(rows, values.reshape(len(rows), M, S, 3).sum(2))
+        traced[rows] = (rec.weight > 0).reshape(len(rows), -1).sum(1)
+    mean, var = moments.mean_and_variance()
+    return GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time)
+
+
+def trace_values(scene: Scene | None, origins: torch.Tensor, wi: torch.Tensor, Le: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Trace the rays of positive weight and return their values ``L V weight``.
+
+    Args:
+        scene: occluders or ``None``.
+        origins: (N, 3) float32 offset origins; wi: (N, 3) directions; Le: (N, 3) predicted
+            environment radiance; weight: (N,) float64 Monte Carlo weights.
+
+    Returns:
+        (N, 3) float64 values, 0 for untraced rays. A hit returns the occluder's radiance.
+    """
+    values = torch.zeros(wi.shape[0], 3, dtype=torch.float64)
+    idx = torch.nonzero(weight > 0).squeeze(1)
+    if idx.numel() == 0:
+        return values
+    L = Le[idx]
+    if scene is not None:
+        o, d = origins[idx], wi[idx].to(torch.float32)
+        if scene.emissive:
+            hit, Lhit = scene.hit_radiance(o, d)
+            L = torch.where(hit[:, None] > 0, Lhit, L)
+        else:
+            L = L * (1 - scene.occluded(o, d))[:, None]
+    values[idx] = L.to(torch.float64) * weight[idx, None]
+    return values

@@ -1,0 +1,8 @@
+"""Base direction samplers: each a plain class with ``sample(u, n)`` and ``pdf(wi, n)``."""
+
+from .cosine import CosineSampler
+from .environment import EnvironmentSampler
+from .mixture import MixtureSampler, PowerMISSampler
+from .record import DirectionSample
+
+__all__ = ["CosineSampler", "DirectionSample", "EnvironmentSampler", "MixtureSampler", "PowerMISSampler"]
