@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -21,6 +24,11 @@ from torch_affinity.testing import (
 )
 
 INV_4PI = 1.0 / (4.0 * math.pi)
+
+
+def test_module_imports_without_scipy():
+    code = "import sys; sys.modules['scipy'] = None; import torch_affinity.testing"
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parents[1])
 
 
 # ----------------------------------------------------------------------------
@@ -197,16 +205,21 @@ def test_sidak_threshold():
 
 def test_p_value_matches_scipy():
     stats = pytest.importorskip("scipy.stats")
-    for stat, dof in [(0.5, 1), (3.84, 1), (10.0, 3), (120.0, 100), (2100.0, 2047), (1900.0, 2047),
-                      (2500.0, 2047), (40.0, 7)]:
-        assert _chi2_sf(stat, dof) == pytest.approx(stats.chi2.sf(stat, dof), rel=1e-8, abs=1e-300)
-    result = chi2_sphere_test(uniform_sphere_sampler(11), uniform_pdf, n_samples=50_000, res=(8, 16))
+    cases = [(0.5, 1), (3.84, 1), (10.0, 3), (120.0, 100), (40.0, 7),
+             (2100.0, 2047), (1900.0, 2047), (2500.0, 2047)]
+    for stat, dof in cases:
+        assert _chi2_sf(stat, dof) == pytest.approx(stats.chi2.sf(stat, dof), rel=1e-8)
+    result = chi2_sphere_test(
+        uniform_sphere_sampler(11), uniform_pdf, n_samples=50_000, res=(8, 16)
+    )
     assert result.p_value == pytest.approx(stats.chi2.sf(result.statistic, result.dof), rel=1e-8)
 
 
 def test_statistic_matches_scipy_chisquare_without_pooling():
     stats = pytest.importorskip("scipy.stats")
-    result = chi2_sphere_test(uniform_sphere_sampler(12), uniform_pdf, n_samples=50_000, res=(8, 16))
+    result = chi2_sphere_test(
+        uniform_sphere_sampler(12), uniform_pdf, n_samples=50_000, res=(8, 16)
+    )
     obs = result.observed.flatten().numpy()
     exp = result.expected.flatten().numpy()
     ref = stats.chisquare(obs, exp * obs.sum() / exp.sum())
@@ -227,7 +240,8 @@ def test_pooling_follows_mitsuba():
     assert groups == 2 and dof == 1
     assert stat == pytest.approx(expected_stat)
     # Nothing to pool.
-    stat, dof, groups = _pool_cells(torch.tensor([4.0, 6.0]).double(), torch.tensor([5.0, 5.0]).double(), 5.0)
+    two = torch.tensor([5.0, 5.0], dtype=torch.float64)
+    stat, dof, groups = _pool_cells(torch.tensor([4.0, 6.0], dtype=torch.float64), two, 5.0)
     assert (stat, dof, groups) == (pytest.approx(0.4), 1, 2)
 
 
@@ -320,6 +334,12 @@ def test_zero_variance_path():
     with pytest.raises(AssertionError, match="zero standard error"):
         assert_unbiased(f32, 0.1)
     assert_unbiased(f32, 0.1, exact_rtol=1e-6)
+    # Rounding in the float64 mean/std of identical replicates must not look like a bias
+    # (for R = 1000 copies of 0.7 the mean is off by 1 ulp and the std is ~1e-16, z ~ -30).
+    for value in (0.1, 0.7, 1 / 3, 2.2):
+        for r in (7, 33, 1000):
+            z = assert_unbiased(torch.full((r,), value, dtype=torch.float64), value)
+            assert z.item() == 0.0
 
 
 def test_unbiased_rejects_bad_input():
@@ -360,7 +380,8 @@ def test_variance_ratio_zero_variance_and_columns():
 
 def test_variance_ratio_matches_exact_f_test():
     stats = pytest.importorskip("scipy.stats")
-    for ratio, n_a, n_b in [(0.9, 2000, 2000), (0.8, 500, 1000), (1.1, 3000, 1000), (0.95, 200, 200)]:
+    cases = [(0.9, 2000, 2000), (0.8, 500, 1000), (1.1, 3000, 1000), (0.95, 200, 200)]
+    for ratio, n_a, n_b in cases:
         res = variance_ratio(ratio, 1.0, n_a, n_b)
         exact = stats.f.cdf(ratio, n_a - 1, n_b - 1)
         # Normal approximation of log F: the z-scores agree closely for large n.

@@ -115,7 +115,8 @@ class Chi2Result:
     observed: torch.Tensor
     expected: torch.Tensor
 
-    def __bool__(self) -> bool:  # pragma: no cover - convenience only
+    def __bool__(self) -> bool:
+        """``bool(result)`` is ``result.passed``."""
         return self.passed
 
     def table(self, max_rows: int = 16, max_cols: int = 16) -> str:
@@ -451,7 +452,9 @@ def chi2_sphere_test(
     q_nf = int((~torch.isfinite(qvals)).sum())
     q_neg = int((qvals < 0).sum())
     if q_nf:
-        problems.append(f"pdf is non-finite (NaN/inf) at {q_nf} of {qvals.numel()} quadrature points")
+        problems.append(
+            f"pdf is non-finite (NaN/inf) at {q_nf} of {qvals.numel()} quadrature points"
+        )
     if q_neg:
         problems.append(f"pdf is negative at {q_neg} of {qvals.numel()} quadrature points")
     cell_solid_angle = 4.0 * math.pi / (rows * cols)
@@ -591,11 +594,17 @@ def assert_unbiased(
 
     Computes the mean of the ``R`` replicates, its standard error
     ``std(ddof=1) / sqrt(R)`` and the z-score per column, and fails if
-    ``|z| >= z_max`` in any column. A column with zero standard error (an
-    exact estimator, e.g. a zero-variance furnace case) passes only if its
-    mean equals the reference to within ``exact_rtol`` relative. Non-finite
-    estimates always fail. Use :func:`detectable_relative_bias` to check that
-    the test is powerful enough to see the bias you care about.
+    ``|z| >= z_max`` in any column.
+
+    A column with (numerically) zero standard error, ``std_error <=
+    exact_rtol * |mean|``, is an exact estimator (e.g. a zero-variance
+    furnace case): it passes only if its mean equals the reference to within
+    ``exact_rtol`` relative, and its returned z-score is 0. (Float64 rounding
+    alone makes the standard error of identical replicates ~1e-16 relative
+    rather than exactly 0, with a huge z-score.)
+
+    Non-finite estimates always fail. Use :func:`detectable_relative_bias` to
+    check that the test is powerful enough to see the bias you care about.
 
     The replicates must be independent (different seeds); the z-test relies
     on the mean of ``R`` replicates being approximately normal, so use
@@ -607,8 +616,9 @@ def assert_unbiased(
         reference: Float, or tensor broadcastable to ``(C,)``.
         z_max: Failure threshold on ``|z|``.
         what: Label prefixed to the failure message.
-        exact_rtol: Relative tolerance for the zero-standard-error case
-            (loosen it for float32 estimators).
+        exact_rtol: Relative tolerance defining a zero standard error and
+            the allowed relative error in that case (loosen it, e.g. to 1e-6,
+            for float32 estimators).
 
     Returns:
         float64 z-scores: a 0-d tensor for ``(R,)`` input, ``(C,)`` otherwise.
@@ -642,12 +652,14 @@ def assert_unbiased(
         else:
             rel = 0.0 if m == rf else math.copysign(math.inf, m - rf)
         col = f"[column {c}] " if mean.dim() > 0 else ""
-        if s == 0:
+        if s <= exact_rtol * abs(m):
+            # Numerically zero standard error: identical replicates up to rounding (summing
+            # R equal float64 values already gives a standard error of ~1e-16 relative).
             if not abs(m - rf) <= exact_rtol * abs(rf):
                 failures.append(
-                    f"{col}zero standard error (all {r} replicates equal {m:.17g}) but the mean "
-                    f"differs from the reference {rf:.17g} (relative error {rel:.3g}, "
-                    f"tolerance {exact_rtol:g})"
+                    f"{col}zero standard error ({s:.3g}; all {r} replicates are ~{m:.17g}) "
+                    f"but the mean differs from the reference {rf:.17g} "
+                    f"(relative error {rel:.3g}, tolerance {exact_rtol:g})"
                 )
         elif not abs(zc) < z_max:
             failures.append(
@@ -658,7 +670,8 @@ def assert_unbiased(
         shown = failures[:10]
         more = f"\n... and {len(failures) - 10} more columns" if len(failures) > 10 else ""
         raise AssertionError(f"{prefix}estimate is biased:\n" + "\n".join(shown) + more)
-    return z
+    # Exact columns passed; their rounding-level z-scores are meaningless.
+    return torch.where(se <= exact_rtol * mean.abs(), torch.zeros_like(z), z)
 
 
 def detectable_relative_bias(
@@ -808,7 +821,9 @@ def assert_variance_less(
     a, b = _f64(samples_a), _f64(samples_b)
     for name, t in (("samples_a", a), ("samples_b", b)):
         if t.dim() not in (1, 2) or t.shape[0] < 2:
-            raise ValueError(f"{name} must have shape (n,) or (n, C) with n >= 2, got {tuple(t.shape)}")
+            raise ValueError(
+                f"{name} must have shape (n,) or (n, C) with n >= 2, got {tuple(t.shape)}"
+            )
     prefix = f"{what}: " if what else ""
     if not (torch.isfinite(a).all() and torch.isfinite(b).all()):
         raise AssertionError(f"{prefix}non-finite samples")
