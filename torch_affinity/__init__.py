@@ -6,13 +6,14 @@ Conventions (world +Z up, lat-long maps with row 0 at +Z) are in DESIGN notes an
 
 from .envmap import EnvironmentMap, rotation_to_world
 from .gather import GatherResult, gather_irradiance
-from .samplers import CosineSampler, DirectionSample, EnvironmentSampler, MixtureSampler, PowerMISSampler
+from .samplers import AffinitySampler, CosineSampler, DirectionSample, EnvironmentSampler, MixtureSampler, PowerMISSampler
 from .scene import Scene, offset_origins
 from .sequences import HaltonSequence, RandomSequence
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "AffinitySampler",
     "CosineSampler",
     "DirectionSample",
     "EnvironmentMap",

@@ -37,13 +37,20 @@ def load_points(path: str) -> tuple[torch.Tensor, torch.Tensor]:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"points file not found: {path}")
     try:
-        with np.load(path, allow_pickle=False) as data:
+        data = np.load(path, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise ValueError(f"{path} is a single array, not an .npz with positions and normals")
+        with data:
             missing = [k for k in ("positions", "normals") if k not in data.files]
             if missing:
                 raise ValueError(f"{path} lacks array(s) {', '.join(missing)} (has: {', '.join(data.files) or 'none'})")
             positions, normals = data["positions"], data["normals"]
     except (zipfile.BadZipFile, OSError) as err:
         raise ValueError(f"{path} is not a readable .npz file: {err}") from None
+    except ValueError as err:
+        if "pickle" in str(err):  # numpy's fallback for files that are neither .npz nor .npy
+            raise ValueError(f"{path} is not an .npz file") from None
+        raise
     try:
         return check_points(torch.from_numpy(np.asarray(positions)), torch.from_numpy(np.asarray(normals)))
     except (ValueError, TypeError) as err:
@@ -57,6 +64,9 @@ def save_npz_atomic(path: str, **arrays: np.ndarray) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             np.savez(fh, **arrays)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual mode
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -40,8 +40,10 @@ def rotation_to_world(up: str = "z", rotate_deg: float = 0.0) -> torch.Tensor:
         (3, 3) float64 rotation ``R`` with ``w_world = R @ w_map``.
 
     Raises:
-        ValueError: for an unknown ``up``.
+        ValueError: for an unknown ``up`` or a non-finite angle.
     """
+    if not math.isfinite(rotate_deg):
+        raise ValueError(f"map rotation must be finite, got {rotate_deg} degrees")
     c, s = math.cos(math.radians(rotate_deg)), math.sin(math.radians(rotate_deg))
     spin = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
     if up == "z":
@@ -57,15 +59,14 @@ def check_radiance(radiance: torch.Tensor, what: str = "environment map") -> Non
     """Raise ``ValueError`` naming the first NaN, Inf or negative value of a (H, W, 3) map."""
     if radiance.ndim != 3 or radiance.shape[2] != 3 or radiance.shape[0] < 1 or radiance.shape[1] < 1:
         raise ValueError(f"{what} must have shape (H, W, 3), got {tuple(radiance.shape)}")
-    for bad, name in ((torch.isnan(radiance), "NaN"), (torch.isinf(radiance), "Inf"), (radiance < 0, "negative")):
-        if bool(bad.any()):
-            flat = int(torch.nonzero(bad.reshape(-1))[0])
-            i, rest = divmod(flat, radiance.shape[1] * 3)
-            j, ch = divmod(rest, 3)
-            value = float(radiance.reshape(-1)[flat])
-            raise ValueError(
-                f"{what} has {name} radiance {value} at row {i}, column {j}, channel {'RGB'[ch]}"
-            )
+    bad = ~torch.isfinite(radiance) | (radiance < 0)
+    if bool(bad.any()):
+        flat = int(torch.nonzero(bad.reshape(-1))[0])
+        value = float(radiance.reshape(-1)[flat])
+        kind = "NaN" if math.isnan(value) else "Inf" if math.isinf(value) else "negative"
+        i, rest = divmod(flat, radiance.shape[1] * 3)
+        j, ch = divmod(rest, 3)
+        raise ValueError(f"{what} has {kind} radiance {value} at row {i}, column {j}, channel {'RGB'[ch]}")
 
 
 class EnvironmentMap:

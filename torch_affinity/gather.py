@@ -101,8 +101,10 @@ def gather_irradiance(
     positions: torch.Tensor,
     normals: torch.Tensor,
     sampler,
-    rays: int,
+    rays: int | torch.Tensor,
     *,
+    budget: str = "candidates",
+    max_candidates: int | None = None,
     seed: int = 0,
     sequence: str = "halton",
     ray_epsilon: float = DEFAULT_RAY_EPSILON,
@@ -117,12 +119,20 @@ def gather_irradiance(
     distributed as ``p`` (pseudo-random, or Halton shifted by a uniform random offset per point).
     Points are processed in tiles of about ``tile_rays`` rays to bound memory; sums are float64.
 
+    An :class:`~torch_affinity.samplers.AffinitySampler`, a per-point budget tensor or
+    ``budget="traced"`` run the round loop of :func:`torch_affinity.adaptive.gather_adaptive`
+    (see there for the unbiasedness of each budget).
+
     Args:
         scene: occluders, or ``None`` for none.
         positions: (P, 3) shading points.
         normals: (P, 3) normals (normalised here).
         sampler: a base sampler (``sample``/``pdf``, ``dims``, ``rays_per_candidate``).
-        rays: candidates per point.
+        rays: candidates per point (an int, or a (P,) int tensor fixed before the gather);
+            with ``budget="traced"`` the traced rays to reach per point.
+        budget: ``"candidates"`` (exactly unbiased) or ``"traced"`` (the paper's rule: a
+            ratio estimator with O(1/N) bias).
+        max_candidates: cap on candidates per point with ``budget="traced"``.
         seed: seed of every random number used.
         sequence: ``"halton"`` or ``"random"``.
         ray_epsilon: relative ray-origin offset (see :func:`~torch_affinity.scene.offset_origins`).
@@ -134,6 +144,13 @@ def gather_irradiance(
     Raises:
         ValueError: bad points (see :func:`check_points`) or ``rays < 1``.
     """
+    if budget != "candidates" or isinstance(rays, torch.Tensor) or hasattr(sampler, "rule"):
+        from .adaptive import gather_adaptive
+
+        return gather_adaptive(
+            scene, positions, normals, sampler, rays, budget=budget, max_candidates=max_candidates,
+            seed=seed, sequence=sequence, ray_epsilon=ray_epsilon,
+        )
     positions, normals = check_points(positions, normals)
     if rays < 1:
         raise ValueError(f"rays must be at least 1, got {rays}")

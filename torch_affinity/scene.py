@@ -6,6 +6,7 @@ are split over a thread pool (embreex releases the GIL during the queries).
 
 from __future__ import annotations
 
+import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 
@@ -33,7 +34,12 @@ def offset_origins(positions: torch.Tensor, normals: torch.Tensor, epsilon: floa
 
     Returns:
         (P, 3) float32 origins.
+
+    Raises:
+        ValueError: ``epsilon`` is not finite and positive.
     """
+    if not (math.isfinite(epsilon) and epsilon > 0):
+        raise ValueError(f"ray epsilon must be finite and positive, got {epsilon}")
     p = positions.to(torch.float64)
     scale = p.abs().amax(-1, keepdim=True).clamp_min(1.0)
     return (p + normals.to(torch.float64) * (epsilon * scale)).to(torch.float32)

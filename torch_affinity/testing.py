@@ -330,8 +330,16 @@ def chi2_sphere_test(
     sphere differs from 1 by more than ``integral_tol``; or fewer than two
     groups remain (``dof < 1``).
 
-    Restricted domains (e.g. hemispheres) are supported by the pdf returning
-    0 there: cells with zero expected and zero observed counts are ignored.
+    A cell counts as having zero expected count when its probability mass is
+    at most 1e-12. Restricted domains (e.g. hemispheres) are supported by the
+    pdf returning 0 there: cells with zero expected and zero observed counts
+    are ignored.
+
+    The midpoint rule is only as good as ``quad`` for the cell size: for a
+    sharply peaked pdf (e.g. a cosine power lobe with exponent 50 on a 16x32
+    grid) ``quad=8`` underestimates the integral by a few percent, which
+    both trips the integral check and biases the statistic. Raise ``quad``
+    or ``res`` until ``pdf_integral`` is close to 1.
     A sample exactly on a ``cos(theta)`` row boundary is binned into the row
     towards +Z, so a sampler that returns ``z == 0`` for a pdf supported on
     ``z >= 0`` is binned into the upper hemisphere (with even ``rows``).

@@ -1,8 +1,9 @@
 """Base direction samplers: each a plain class with ``sample(u, n)`` and ``pdf(wi, n)``."""
 
+from .affinity import AffinitySampler, luminance_ratio
 from .cosine import CosineSampler
 from .environment import EnvironmentSampler
 from .mixture import MixtureSampler, PowerMISSampler
 from .record import DirectionSample
 
-__all__ = ["CosineSampler", "DirectionSample", "EnvironmentSampler", "MixtureSampler", "PowerMISSampler"]
+__all__ = ["AffinitySampler", "luminance_ratio", "CosineSampler", "DirectionSample", "EnvironmentSampler", "MixtureSampler", "PowerMISSampler"]

@@ -1,0 +1,121 @@
+"""The affinity map: per shading point, a pyramid of lat-long textures of weighted ratings.
+
+Storage is batched over ``slots`` (the shading points of a tile) in flat tensors indexed by
+``slot * pixels_per_slot + level_offset + row * width + col``, with two float64 channels
+``sum(r w)`` and ``sum(w)`` and an int32 epoch per pixel. A pixel whose epoch differs from its
+slot's current epoch is *empty*; :meth:`AffinityMap.clear` starts a new batch for some slots with
+one increment each, no memset. Levels are finest first, heights ``height, height/2, ...``
+(at least 1), widths twice the heights, in the world frame of DESIGN.md section 1.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .warp import TWO_PI, direction_to_spherical
+
+MIN_AFFINITY = 1e-6
+"""Hard floor on every acceptance probability: Russian roulette with probability 0 would drop
+directions that may carry light (bias); weights ``1/a`` therefore stay at most 1e6."""
+
+
+def level_heights(height: int, levels: int) -> list[int]:
+    """Heights of a pyramid, finest first: ``height, height // 2, ...`` (each at least 1)."""
+    if height < 1 or levels < 1:
+        raise ValueError(f"affinity map needs height >= 1 and levels >= 1, got {height} and {levels}")
+    return [max(1, height >> k) for k in range(levels)]
+
+
+class AffinityMap:
+    """Batched affinity pyramids for ``n_slots`` shading points.
+
+    Args:
+        n_slots: number of points held at once (a tile).
+        height: rows of the finest level (its width is ``2 * height``).
+        levels: number of levels.
+        tol: the paper's tolerance; a pixel of a level of height h never rejects below
+            ``a_min = min(1, 1 / (tol h^2))`` (tol 0: no rejection at all).
+        prior: weight of the average of 1 that every cleared pixel starts with.
+
+    Raises:
+        ValueError: negative or non-finite ``tol``/``prior``, or bad sizes.
+    """
+
+    def __init__(self, n_slots: int, height: int = 16, levels: int = 5, tol: float = 1.0, prior: float = 1.0) -> None:
+        if not (math.isfinite(tol) and tol >= 0):
+            raise ValueError(f"tol must be finite and >= 0, got {tol}")
+        if not (math.isfinite(prior) and prior >= 0):
+            raise ValueError(f"prior must be finite and >= 0, got {prior}")
+        self.heights = level_heights(height, levels)
+        sizes = [2 * h * h for h in self.heights]
+        self.offsets = [sum(sizes[:k]) for k in range(len(sizes))]
+        self.pixels_per_slot = sum(sizes)
+        self.a_min = [1.0 if tol * h * h <= 1.0 else 1.0 / (tol * h * h) for h in self.heights]
+        self.tol, self.prior = float(tol), float(prior)
+        self.n_slots = int(n_slots)
+        size = self.n_slots * self.pixels_per_slot
+        self.sum_rw = torch.zeros(size, dtype=torch.float64)
+        self.sum_w = torch.zeros(size, dtype=torch.float64)
+        self.epoch = torch.zeros(size, dtype=torch.int32)
+        self.current = torch.ones(self.n_slots, dtype=torch.int32)  # every pixel starts empty
+
+    def clear(self, slots: torch.Tensor | None = None) -> None:
+        """Empty the maps of ``slots`` (default all) for a new batch: one epoch increment each."""
+        if slots is None:
+            self.current += 1
+        else:
+            self.current[slots] += 1
+
+    def pixels(self, slots: torch.Tensor, wi: torch.Tensor) -> torch.Tensor:
+        """Flat pixel indices (levels, N) int64 of directions ``wi`` (N, 3) in maps ``slots`` (N,)."""
+        theta, phi = direction_to_spherical(wi)
+        base = slots.to(torch.int64) * self.pixels_per_slot
+        out = []
+        for h, off in zip(self.heights, self.offsets):
+            row = (theta * (h / math.pi)).long().clamp_(0, h - 1)
+            col = (phi * (2 * h / TWO_PI)).long().clamp_(0, 2 * h - 1)
+            out.append(base + off + row * (2 * h) + col)
+        return torch.stack(out)
+
+    def affinity(self, slots: torch.Tensor, wi: torch.Tensor, pixels: torch.Tensor | None = None) -> torch.Tensor:
+        """The paper's acceptance probability (N,) float64 at ``wi`` (N, 3) for maps ``slots`` (N,).
+
+        Finest level first, the first non-empty pixel gives ``a_t = (sum(r w) + prior) /
+        (sum(w) + prior)`` clamped to 1, rescaled to ``a_min + a_t (1 - a_min)``; 1 where every
+        level is empty. Never below :data:`MIN_AFFINITY`.
+        """
+        pix = self.pixels(slots, wi) if pixels is None else pixels
+        current = self.current[slots]
+        a = torch.ones(wi.shape[0], dtype=torch.float64)
+        found = torch.zeros(wi.shape[0], dtype=torch.bool)
+        for level in range(len(self.heights)):
+            p = pix[level]
+            here = (self.epoch[p] == current) & ~found
+            a_t = ((self.sum_rw[p] + self.prior) / (self.sum_w[p] + self.prior).clamp_min(1e-300)).clamp_(max=1.0)
+            a_min = self.a_min[level]
+            a = torch.where(here, a_min + a_t * (1.0 - a_min), a)
+            found |= here
+        return a.clamp_(min=MIN_AFFINITY)
+
+    def update(self, slots: torch.Tensor, wi: torch.Tensor, r: torch.Tensor, w: torch.Tensor, pixels: torch.Tensor | None = None) -> None:
+        """Add ``r w`` and ``w`` to the pixel of ``wi`` at every level (one ``index_add_`` each channel).
+
+        Args:
+            slots: (N,) maps; wi: (N, 3) directions of traced rays; r: (N,) non-negative
+                ratings (may exceed 1); w: (N,) weights, ``1 / a`` of each ray's acceptance.
+        """
+        if wi.shape[0] == 0:
+            return
+        pix = (self.pixels(slots, wi) if pixels is None else pixels).reshape(-1)  # (levels*N,)
+        current = self.current[slots].repeat(len(self.heights))
+        stale = self.epoch[pix] != current
+        if bool(stale.any()):
+            p = pix[stale]
+            self.sum_rw[p] = 0.0
+            self.sum_w[p] = 0.0
+            self.epoch[p] = current[stale]
+        w = w.to(torch.float64).repeat(len(self.heights))
+        self.sum_rw.index_add_(0, pix, r.to(torch.float64).repeat(len(self.heights)) * w)
+        self.sum_w.index_add_(0, pix, w)

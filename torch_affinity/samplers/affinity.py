@@ -1,0 +1,185 @@
+"""Adaptive importance sampling by Russian roulette against an affinity map (Neulander 2010).
+
+Candidates come from any base sampler; those outside the BSDF support are rejected outright;
+the others are kept with probability ``a`` chosen from the rays traced before the current round
+and weighted by ``1 / a`` when kept. Because ``a`` depends only on earlier rays and the roulette
+uniform comes from its own stream, ``E[[kept] / a] = 1`` and every candidate's expected value is
+the irradiance: the estimator is unbiased for any acceptance rule that keeps ``a > 0``.
+
+Two acceptance rules:
+
+- ``"paper"``: the paper's map. The rating of a traced ray (default: luminance of the returned
+  radiance over the luminance the base predicted) is averaged per pixel of a lat-long pyramid
+  with weights ``1 / a``; the finest non-empty pixel gives ``a`` (see
+  :class:`~torch_affinity.affinity_map.AffinityMap`).
+- ``"efficient"`` (default): the acceptance minimising variance x cost, in the spirit of
+  efficiency-aware Russian roulette (Rath et al. 2022). For cells j of a lat-long grid with
+  candidate share ``P_j`` and second moment ``M2_j`` of the unweighted values ``u = f / p``,
+  ``V(a) C(a)`` with ``V = sum_j P_j M2_j / a_j - E^2`` and ``C = c_cand + c_ray sum_j P_j a_j``
+  is stationary at ``a_j = sqrt(M2_j C / (c_ray V))``. Evaluated at the base sampler (a = 1), this
+  is ``a_j = sqrt((1 + c_cand / c_ray) M2_j / (M2 - E^2))`` with ``M2 = sum_j P_j M2_j`` the
+  point's average second moment and E its irradiance, both estimated without bias from the
+  point's own traced rays whatever acceptance they had (so there is no feedback loop through
+  the running variance of the adapted estimator, and rejection cannot run away). ``M2_j`` gets a prior of ``prior``
+  pseudo-rays of the average: ``(sum_j u^2 + prior M2) / (t_j + prior)``, so a cell that has only
+  returned darkness is rejected gradually (``a`` falls as ``sqrt(prior / (t_j + prior))``), a cell with
+  average returns (what importance sampling aims for) is never rejected, and partly visible
+  cells (penumbrae, a sun behind an edge) keep ``a`` near 1, and so does every cell of a point
+  whose base estimate already has a low relative variance. Acceptance never drops below ``floor``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+from ..affinity_map import MIN_AFFINITY, AffinityMap
+from ..envmap import luminance
+
+Rating = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def luminance_ratio(L: torch.Tensor, Le: torch.Tensor) -> torch.Tensor:
+    """Default rating: ``lum(L) / lum(Le)`` of returned ``L`` (N, 3) over predicted ``Le`` (N, 3).
+
+    Where the prediction is zero the rating is 1 if the ray returned light (an emitting
+    occluder against a black sky) and 0 otherwise. May exceed 1 (bright occluders). (N,) float64.
+    """
+    got, want = luminance(L.to(torch.float64)), luminance(Le.to(torch.float64))
+    return torch.where(want > 0, got / torch.where(want > 0, want, torch.ones_like(want)), (got > 0).to(torch.float64))
+
+
+class PaperRule:
+    """The paper's acceptance: the affinity map's value at the candidate's direction."""
+
+    def __init__(self, height: int, levels: int, tol: float, prior: float, rating: Rating) -> None:
+        self.height, self.levels, self.tol, self.prior, self.rating = height, levels, tol, prior, rating
+
+    def start(self, n_slots: int) -> None:
+        """Allocate maps for a tile of ``n_slots`` points (all empty)."""
+        self.map = AffinityMap(n_slots, self.height, self.levels, self.tol, self.prior)
+
+    def accept(self, slots: torch.Tensor, wi: torch.Tensor) -> torch.Tensor:
+        """Acceptance (N,) float64 of candidates ``wi`` (N, 3) of points ``slots`` (N,)."""
+        return self.map.affinity(slots, wi)
+
+    def observe(self, slots: torch.Tensor, wi: torch.Tensor, a: torch.Tensor, L: torch.Tensor, Le: torch.Tensor, u: torch.Tensor) -> None:
+        """Feed back traced rays: returned ``L`` and predicted ``Le`` (N, 3), acceptance ``a`` (N,)."""
+        r = self.rating(L, Le)
+        if bool((r < 0).any()) or not bool(torch.isfinite(r).all()):
+            raise ValueError("ratings must be finite and non-negative")
+        self.map.update(slots, wi, r, 1.0 / a)
+
+    def count(self, slots: torch.Tensor, candidates: torch.Tensor) -> None:
+        """The paper's rule keeps no per-point statistics."""
+
+
+class EfficiencyRule:
+    """Variance x cost optimal acceptance per cell, with a pseudo-ray prior (module docstring)."""
+
+    def __init__(self, height: int, floor: float, candidate_cost: float, prior: float) -> None:
+        if not 0.0 < floor <= 1.0:
+            raise ValueError(f"floor must be in (0, 1], got {floor}")
+        if not candidate_cost >= 0.0:
+            raise ValueError(f"candidate_cost must be >= 0, got {candidate_cost}")
+        if not prior > 0.0:
+            raise ValueError(f"prior must be > 0 for the efficient rule, got {prior}")
+        self.height, self.floor, self.prior = height, float(floor), float(prior)
+        self.cost = 1.0 + float(candidate_cost)  # of a traced candidate, in rays
+
+    def start(self, n_slots: int) -> None:
+        """Allocate one-level maps holding ``sum u^2`` and the traced count per cell, and the
+        per-point running sums of ``u / a``, ``u^2 / a`` and of candidates."""
+        self.map = AffinityMap(n_slots, self.height, 1, tol=0.0, prior=0.0)
+        self.e_sum = torch.zeros(n_slots, dtype=torch.float64)
+        self.m2_sum = torch.zeros(n_slots, dtype=torch.float64)
+        self.n = torch.zeros(n_slots, dtype=torch.float64)
+
+    def accept(self, slots: torch.Tensor, wi: torch.Tensor) -> torch.Tensor:
+        """Acceptance (N,) float64 of candidates ``wi`` (N, 3) of points ``slots`` (N,)."""
+        pix = self.map.pixels(slots, wi)[0]
+        filled = self.map.epoch[pix] == self.map.current[slots]
+        s2 = torch.where(filled, self.map.sum_rw[pix], torch.zeros(pix.shape, dtype=torch.float64))
+        t = torch.where(filled, self.map.sum_w[pix], torch.zeros_like(s2))
+        n = self.n[slots].clamp_min(1.0)
+        m2 = self.m2_sum[slots] / n  # the base's second moment per candidate
+        e = self.e_sum[slots] / n
+        var = m2 - e * e  # the base's variance per candidate
+        m2_cell = (s2 + self.prior * m2) / (t + self.prior)
+        a = (self.cost * m2_cell / var.clamp_min(1e-300)).sqrt().clamp_(self.floor, 1.0)
+        return torch.where(var > 0, a, torch.ones_like(a))
+
+    def observe(self, slots: torch.Tensor, wi: torch.Tensor, a: torch.Tensor, L: torch.Tensor, Le: torch.Tensor, u: torch.Tensor) -> None:
+        """Feed back traced rays; ``u`` (N,) float64 is the unweighted luminance value ``f / p``."""
+        self.map.update(slots, wi, u * u, torch.ones_like(u))
+        self.e_sum.index_add_(0, slots, u / a)
+        self.m2_sum.index_add_(0, slots, u * u / a)
+
+    def count(self, slots: torch.Tensor, candidates: torch.Tensor) -> None:
+        """Add the round's counted candidates (A,) of points ``slots`` (A,)."""
+        self.n[slots] += candidates.to(torch.float64)
+
+
+class AffinitySampler:
+    """Wraps a base sampler with Russian roulette against an adaptive affinity map.
+
+    Used through :func:`torch_affinity.gather_irradiance`; unbiased for every rule and budget
+    ``"candidates"`` (see the module docstring); the ``"traced"`` budget is a ratio estimator.
+
+    Args:
+        base: a base sampler with ``rays_per_candidate == 1`` (environment, cosine, mixture).
+        rule: ``"efficient"`` (default) or ``"paper"``.
+        resolution: rows of the finest map level (columns are twice as many).
+        levels: pyramid levels (``"paper"`` rule only).
+        tol: the paper's tolerance (``"paper"`` only); 0 disables rejection.
+        prior: ``"paper"``: weight of the cleared pixels' average of 1; ``"efficient"``:
+            pseudo-rays of the point's average second moment in every cell.
+        round_size: candidates per point per round; the map is updated between rounds.
+        rating: rating of a traced ray ``(L, Le) -> r`` (``"paper"`` only); default
+            :func:`luminance_ratio`.
+        floor: lowest acceptance of the ``"efficient"`` rule.
+        candidate_cost: cost of a candidate relative to a traced ray (``"efficient"`` only).
+
+    Raises:
+        ValueError: unknown rule or out-of-range parameters.
+    """
+
+    def __init__(
+        self,
+        base,
+        rule: str = "efficient",
+        resolution: int | None = None,
+        levels: int | None = None,
+        tol: float = 1.0,
+        prior: float = 1.0,
+        round_size: int = 16,
+        rating: Rating | None = None,
+        floor: float = 0.1,
+        candidate_cost: float = 0.25,
+    ) -> None:
+        if getattr(base, "rays_per_candidate", 1) != 1:
+            raise ValueError("the affinity sampler needs a base sampler with one ray per candidate")
+        if round_size < 1:
+            raise ValueError(f"round_size must be >= 1, got {round_size}")
+        self.base, self.rule_name, self.round_size = base, rule, int(round_size)
+        self.dims, self.rays_per_candidate = base.dims, 1
+        if rule == "paper":
+            self.rule = PaperRule(resolution or 16, levels or 5, tol, prior, rating or luminance_ratio)
+        elif rule == "efficient":
+            if levels not in (None, 1):
+                raise ValueError("the efficient rule uses one map level")
+            self.rule = EfficiencyRule(resolution or 32, floor, candidate_cost, prior)
+        else:
+            raise ValueError(f"unknown acceptance rule {rule!r}: expected 'efficient' or 'paper'")
+
+    def sample(self, u: torch.Tensor, n: torch.Tensor):
+        """The base sampler's candidates (the roulette happens in the gather)."""
+        return self.base.sample(u, n)
+
+    def pdf(self, wi: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+        """The base sampler's candidate pdf (N,) float64."""
+        return self.base.pdf(wi, n)
+
+
+__all__ = ["AffinitySampler", "EfficiencyRule", "MIN_AFFINITY", "PaperRule", "luminance_ratio"]
