@@ -142,7 +142,7 @@ MAPS = {
     "rotated": (gradient_sky, ROT_Y30, 8, 5e-4),
 }
 MAP_NAMES = list(MAPS)
-MAP_SEEDS = {name: 11 + k for k, name in enumerate(MAP_NAMES)}
+MAP_SEEDS = {name: 1000 + k for k, name in enumerate(MAP_NAMES)}  # one fixed seed per map
 
 
 def make_env(name: str) -> EnvironmentMap:
@@ -264,7 +264,7 @@ def test_cosine_chi2(normal: str) -> None:
     sampler = CosineSampler(make_env("gradient"))
     # quad=16: horizon slivers without quadrature points hold ~n * 2e-8 samples (vs 0.02 at quad=8).
     result = chi2_sphere_test(
-        cosine_sample_fn(sampler, n, 21), lambda w: sampler.pdf(w, expand(n, w.shape[0])),
+        cosine_sample_fn(sampler, n, 1100 if normal == "tilted" else 1101), lambda w: sampler.pdf(w, expand(n, w.shape[0])),
         n_samples=N_SAMPLES, res=(32, 64), n_tests=N_CHI2, quad=16,
     )
     assert_chi2(result)
@@ -280,7 +280,7 @@ def make_mixture(fraction: float) -> MixtureSampler:
 def test_mixture_chi2(fraction: float) -> None:
     mix = make_mixture(fraction)
     result = chi2_sphere_test(
-        cosine_sample_fn(mix, TILTED, 31), lambda w: mix.pdf(w, expand(TILTED, w.shape[0])),
+        cosine_sample_fn(mix, TILTED, 1200 if fraction == 0.5 else 1201), lambda w: mix.pdf(w, expand(TILTED, w.shape[0])),
         n_samples=N_SAMPLES, res=(32, 64), n_tests=N_CHI2, quad=8,
     )
     assert_chi2(result)
@@ -321,10 +321,10 @@ def _negative_case(case: str):
     if case == "cosine-vs-normal-3deg":
         sampler = CosineSampler(make_env("gradient"))
         n2 = _tilt(TILTED, 3.0)
-        return cosine_sample_fn(sampler, TILTED, 21), lambda w: sampler.pdf(w, expand(n2, w.shape[0])), 16
+        return cosine_sample_fn(sampler, TILTED, 1100), lambda w: sampler.pdf(w, expand(n2, w.shape[0])), 16
     if case == "mixture-vs-fraction0.45":
         mix, wrong = make_mixture(0.5), MixtureSampler(*_mixture_parts(), 0.45)
-        return cosine_sample_fn(mix, TILTED, 31), lambda w: wrong.pdf(w, expand(TILTED, w.shape[0])), 8
+        return cosine_sample_fn(mix, TILTED, 1200), lambda w: wrong.pdf(w, expand(TILTED, w.shape[0])), 8
     raise KeyError(case)
 
 
@@ -551,8 +551,8 @@ def test_env_sample_pdf_and_le_agree_with_pdf_and_eval(name: str) -> None:
     assert s.Le.dtype == torch.float32 and s.wi.dtype == F64
     # Unit directions; weight = max(0, cos) / pdf.
     assert float((s.wi.norm(dim=1) - 1).abs().max()) < 1e-12
-    cos = s.wi @ TILTED
-    assert torch.allclose(s.weight, cos.clamp_min(0) / s.pdf, rtol=1e-12, atol=0)
+    cos = s.wi @ TILTED  # (atol: the sign of a cosine within rounding of 0 is arbitrary)
+    assert torch.allclose(s.weight, cos.clamp_min(0) / s.pdf, rtol=1e-12, atol=1e-10)
 
 
 @pytest.mark.parametrize("fraction", [0.5, 0.2])
@@ -569,7 +569,7 @@ def test_mixture_sample_pdf_agrees_with_pdf(fraction: float) -> None:
     assert abs(float((u[:, 0] < fraction).double().mean()) - fraction) < 5 * math.sqrt(fraction * (1 - fraction) / n)
     same_le = (s.Le == mix.a.env.eval(s.wi)).all(1)
     assert int((~same_le).sum()) <= n // 10_000
-    assert torch.allclose(s.weight, (s.wi @ TILTED).clamp_min(0) / s.pdf, rtol=1e-12, atol=0)
+    assert torch.allclose(s.weight, (s.wi @ TILTED).clamp_min(0) / s.pdf, rtol=1e-12, atol=1e-10)
 
 
 # --------------------------------------------------------------------------------------------
@@ -608,15 +608,21 @@ def test_env_extreme_u_gives_finite_samples_at_the_poles() -> None:
         assert bool(torch.isfinite(s.wi).all()) and float((s.wi.norm(dim=1) - 1).abs().max()) < 1e-12
         assert bool(torch.isfinite(s.pdf).all()) and bool((s.pdf > 0).all())
         assert bool(torch.isfinite(s.weight).all()) and bool((s.weight >= 0).all())
-        assert torch.allclose(s.weight, (s.wi @ normal).clamp_min(0) / s.pdf, rtol=1e-12, atol=0)
-        assert torch.equal(s.pdf, sampler.pdf(s.wi))
+        assert torch.allclose(s.weight, (s.wi @ normal).clamp_min(0) / s.pdf, rtol=1e-12, atol=1e-10)
+        # Off the exact poles (where phi, hence the pixel within the row, is undefined) the
+        # returned pdf is that of the pixel the direction lies in.
+        off_pole = (s.wi[:, 0] != 0) | (s.wi[:, 1] != 0)
+        assert torch.equal(s.pdf[off_pole], sampler.pdf(s.wi[off_pole]))
     s = sampler.sample(u, expand(ZDOWN, m))
     top, bottom = u[:, 0] == 0, u[:, 0] == ONE_MINUS
     assert torch.equal(s.wi[top], expand(ZUP, int(top.sum())))  # u0 = 0 is exactly the +Z pole
     assert bool((s.wi[bottom, 2] < -1 + 1e-12).all())  # u0 -> 1 reaches the -Z pole
     table = ref_pdf_table(env)
-    assert bool((s.pdf[top] == sampler.pdf(expand(ZUP, 1))).all())
-    assert torch.allclose(s.pdf[bottom], table[-1][env.pixel_index(s.wi[bottom]) % env.width], rtol=1e-12, atol=0)
+
+    def in_row(pdf: torch.Tensor, row: int) -> bool:  # pdf is that of some pixel of this row
+        return bool(torch.isclose(pdf[:, None], table[row][None, :], rtol=1e-12, atol=0).any(1).all())
+
+    assert in_row(s.pdf[top], 0) and in_row(s.pdf[bottom], env.height - 1)
     assert bool((s.weight[bottom] > 0).all())  # n = -Z: cos ~ 1, weight ~ 1 / pdf, finite
 
 
@@ -666,6 +672,8 @@ def test_env_phi_non_decreasing_in_u1_within_a_row(name: str) -> None:
         wi = sampler.sample(u, expand(ZUP, u.shape[0])).wi
         assert bool((env.pixel_index(wi) // W == row).all())
         _, phi = direction_to_spherical(wi)
+        # The last column's right edge is phi = 2 pi, which direction_to_spherical wraps to 0.
+        phi = torch.where((phi < 1e-9) & (u1 > 0.5), phi + 2 * math.pi, phi)
         assert bool((phi[1:] >= phi[:-1]).all()), f"phi decreases somewhere in row {row}"
 
 

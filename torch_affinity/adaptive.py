@@ -9,6 +9,11 @@ traced rays then update the rule's state. Budgets:
 - ``"traced"``: the paper's rule, draw until N rays are traced (at most ``max_candidates``),
   divide by the candidate total T. T is a stopping time: a ratio estimator, consistent but biased
   by O(1/N) (even with constant acceptance a, E[N / T] > a).
+- ``"predicted"``: targets N traced rays and stays exactly unbiased. A pilot pass with N
+  candidates per point and an independent seed measures each point's acceptance; the main pass
+  then draws a fixed ``M_p = ceil(N / rate_p)`` candidates per point (at most ``max_candidates``).
+  ``M_p`` depends only on the pilot's numbers, which are independent of the main pass's, so
+  ``E[sum Y / M_p | M_p] = E``. The pilot's rays are not used in the estimate; its time counts.
 """
 
 from __future__ import annotations
@@ -22,6 +27,9 @@ from .envmap import luminance
 from .gather import GatherResult, check_points
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
 from .sequences import RandomSequence, make_sequence
+
+PILOT_SEED = 0x5BD1E995
+"""Mixed into the seed of the pilot pass of the ``"predicted"`` budget."""
 
 ROULETTE_STREAM = 7
 """Stream of the roulette uniforms: independent of every direction dimension (DESIGN.md 4)."""
@@ -75,8 +83,10 @@ def gather_adaptive(
         sampler: an ``AffinitySampler`` or a base sampler with one ray per candidate.
         rays: ``"candidates"``: candidates per point, an int or a (P,) int tensor;
             ``"traced"``: the traced rays per point to reach.
-        budget: ``"candidates"`` (exactly unbiased) or ``"traced"`` (ratio estimator, O(1/N) bias).
-        max_candidates: cap on candidates per point for ``"traced"`` (default ``64 * rays``).
+        budget: ``"candidates"`` (exactly unbiased), ``"traced"`` (ratio estimator, O(1/N) bias)
+            or ``"predicted"`` (targets a traced count, exactly unbiased); see the module docstring.
+        max_candidates: cap on candidates per point for ``"traced"`` and ``"predicted"``
+            (default ``64 * rays``).
         seed, sequence, ray_epsilon: as in :func:`~torch_affinity.gather_irradiance`.
         tile_points: points whose maps are held at once.
 
@@ -88,8 +98,18 @@ def gather_adaptive(
     """
     positions, normals = check_points(positions, normals)
     P = positions.shape[0]
+    if budget == "predicted":
+        start_time = time.perf_counter()
+        goal = torch.as_tensor(rays, dtype=torch.int64)
+        pilot = gather_adaptive(scene, positions, normals, sampler, rays, seed=seed ^ PILOT_SEED, sequence=sequence, ray_epsilon=ray_epsilon, tile_points=tile_points)
+        rate = (pilot.traced + 1).to(torch.float64) / (pilot.candidates + 2).to(torch.float64)  # Laplace-smoothed
+        cap = max_candidates or 64 * int(goal.max()) if P else 1
+        budget_p = torch.ceil(goal.to(torch.float64) / rate).to(torch.int64).clamp_(min=goal, max=cap) if P else goal
+        result = gather_adaptive(scene, positions, normals, sampler, budget_p, seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, tile_points=tile_points)
+        result.seconds = time.perf_counter() - start_time
+        return result
     if budget not in ("candidates", "traced"):
-        raise ValueError(f"unknown budget {budget!r}: expected 'candidates' or 'traced'")
+        raise ValueError(f"unknown budget {budget!r}: expected 'candidates', 'traced' or 'predicted'")
     target = torch.as_tensor(rays, dtype=torch.int64).expand(P).clone() if P else torch.zeros(0, dtype=torch.int64)
     if P and int(target.min()) < 1:
         raise ValueError(f"rays must be at least 1 per point, got {int(target.min())}")

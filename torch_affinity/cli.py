@@ -13,7 +13,7 @@ import torch
 
 from .envmap import EnvironmentMap
 from .gather import check_points, gather_irradiance
-from .samplers import CosineSampler, EnvironmentSampler, MixtureSampler, PowerMISSampler
+from .samplers import AffinitySampler, CosineSampler, EnvironmentSampler, MixtureSampler, PowerMISSampler
 from .scene import DEFAULT_RAY_EPSILON, Scene
 
 BASE_SAMPLERS = ("env", "cosine", "mis")
@@ -79,8 +79,21 @@ def _add_gather(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--env", required=True, help="RGB equirectangular OpenEXR environment map")
     p.add_argument("--mesh", help="occluder mesh (.ply, .obj, .glb); omit for no occluders")
     p.add_argument("--points", required=True, help=".npz with positions (P,3) and normals (P,3)")
-    p.add_argument("--sampler", required=True, choices=(*BASE_SAMPLERS, "mis-power"), help="direction sampler")
-    p.add_argument("--rays", required=True, type=int, help="candidates per point")
+    p.add_argument("--sampler", required=True, choices=(*BASE_SAMPLERS, "mis-power", "affinity"), help="direction sampler")
+    p.add_argument("--base", choices=BASE_SAMPLERS, default="env", help="base sampler of 'affinity' (default env)")
+    p.add_argument("--rays", required=True, type=int, help="candidates per point (traced rays with --budget traced)")
+    p.add_argument("--budget", choices=("candidates", "traced", "predicted"), default="candidates",
+                   help="'candidates' (exactly unbiased, default), 'traced' (the paper's rule: draw until N are traced; O(1/N) bias) "
+                   "or 'predicted' (about N traced, candidate budget from an independent pilot pass: exactly unbiased)")
+    p.add_argument("--max-candidates", type=int, default=None, help="cap on candidates per point with --budget traced (default 64 x rays)")
+    p.add_argument("--rule", choices=("efficient", "paper"), default="efficient", help="acceptance rule of 'affinity' (default efficient)")
+    p.add_argument("--tol", type=float, default=1.0, help="paper rule: tolerance, a_min = 1/(tol h^2) (default 1)")
+    p.add_argument("--levels", type=int, default=None, help="paper rule: pyramid levels (default 5)")
+    p.add_argument("--resolution", type=int, default=None, help="rows of the finest map level (default 16 paper, 32 efficient)")
+    p.add_argument("--round", type=int, default=16, help="candidates per point per round (default 16)")
+    p.add_argument("--prior", type=float, default=1.0, help="prior weight of cleared map pixels (default 1)")
+    p.add_argument("--floor", type=float, default=0.1, help="efficient rule: lowest acceptance (default 0.1)")
+    p.add_argument("--candidate-cost", type=float, default=0.25, help="efficient rule: candidate cost in traced rays (default 0.25)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random number (default 0)")
     p.add_argument("--out", required=True, help="output .npz (written atomically)")
     p.add_argument("--sequence", choices=("halton", "random"), default="halton", help="direction numbers (default halton)")
@@ -99,8 +112,18 @@ def _run_gather(args: argparse.Namespace) -> int:
     env = EnvironmentMap.from_exr(args.env, args.env_up, args.env_rotate)
     positions, normals = load_points(args.points)
     scene = Scene.from_file(args.mesh, threads=args.threads) if args.mesh else None
-    sampler = make_base_sampler(args.sampler, env, args.mis_fraction)
-    result = gather_irradiance(scene, positions, normals, sampler, args.rays, seed=args.seed, sequence=args.sequence, ray_epsilon=args.ray_epsilon)
+    if args.sampler == "affinity":
+        sampler = AffinitySampler(
+            make_base_sampler(args.base, env, args.mis_fraction), rule=args.rule, resolution=args.resolution,
+            levels=args.levels, tol=args.tol, prior=args.prior, round_size=args.round, floor=args.floor,
+            candidate_cost=args.candidate_cost,
+        )
+    else:
+        sampler = make_base_sampler(args.sampler, env, args.mis_fraction)
+    result = gather_irradiance(
+        scene, positions, normals, sampler, args.rays, budget=args.budget, max_candidates=args.max_candidates,
+        seed=args.seed, sequence=args.sequence, ray_epsilon=args.ray_epsilon,
+    )
     save_npz_atomic(
         args.out,
         irradiance=result.irradiance.numpy(),

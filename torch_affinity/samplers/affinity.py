@@ -30,6 +30,7 @@ Two acceptance rules:
 
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import torch
@@ -162,6 +163,8 @@ class AffinitySampler:
             raise ValueError("the affinity sampler needs a base sampler with one ray per candidate")
         if round_size < 1:
             raise ValueError(f"round_size must be >= 1, got {round_size}")
+        if not (math.isfinite(tol) and tol >= 0):
+            raise ValueError(f"tol must be finite and >= 0, got {tol}")
         self.base, self.rule_name, self.round_size = base, rule, int(round_size)
         self.dims, self.rays_per_candidate = base.dims, 1
         if rule == "paper":

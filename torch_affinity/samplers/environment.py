@@ -7,18 +7,64 @@ import math
 import torch
 
 from ..envmap import EnvironmentMap, luminance
-from ..warp import TWO_PI, spherical_to_direction
-from .record import DirectionSample, cosine_weight
+from ..kernels import fit_guide, invert_cdf, kernel
+from ..warp import TWO_PI
+from .record import DirectionSample
 
 
-def _invert_cdf(cdf: torch.Tensor, u: torch.Tensor, offset: torch.Tensor | None = None) -> torch.Tensor:
-    """Index i with ``cdf[i] <= u < cdf[i + 1]`` (bins of zero width are never returned).
+@kernel
+def _sample_pixels(
+    u: torch.Tensor,
+    n: torch.Tensor,
+    marginal: torch.Tensor,
+    marginal_guide: torch.Tensor,
+    conditional: torch.Tensor,
+    conditional_guide: torch.Tensor,
+    cos_edges: torch.Tensor,
+    pixel_pdf: torch.Tensor,
+    to_world: torch.Tensor,
+    shape: tuple[int, int, int, int, int, int],
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Invert both CDFs and place the direction inside its pixel (one fused pass).
 
-    ``cdf`` is one sorted float64 sequence; ``offset`` (added to ``u``) selects a segment when
-    several CDFs are stored end to end with disjoint value ranges.
+    Args:
+        u: (N, 2) float64 in [0, 1); n: (N, 3) float64 unit normals.
+        marginal: (H + 1,) float64 CDF over rows; conditional: (H * (W + 1),) float64 CDFs
+            of the rows end to end; *_guide: their int32 guide tables (G_m + 1, H * (G_c + 1)).
+        cos_edges: (H + 1,) float64 cos(theta) of the row edges; pixel_pdf: (H * W,) float64.
+        to_world: (9,) float64 row-major rotation from the map frame to the world.
+        shape: ``(H, W, G_m, G_c, marginal steps, conditional steps)``.
+
+    Returns:
+        ``(wi, pixel, pdf, weight)``: (N, 3) float64 world directions, (N,) int32 flat pixel
+        indices, (N,) float64 solid-angle pdf and cosine weight ``max(0, n . wi) / pdf``.
     """
-    value = u.contiguous() if offset is None else u + offset
-    return torch.searchsorted(cdf, value, right=True) - 1
+    H, W, Gm, Gc, steps_m, steps_c = shape
+    u0, u1 = u[:, 0], u[:, 1]
+    row = invert_cdf(marginal, marginal_guide, u0, 0, H, Gm, steps_m)
+    c0, c1 = marginal[row], marginal[row + 1]
+    f0 = ((u0 - c0) / (c1 - c0).clamp_min(1e-300)).clamp(0.0, 1.0)
+    e0 = cos_edges[row]
+    cos_t = e0 + f0 * (cos_edges[row + 1] - e0)
+    col = invert_cdf(conditional, conditional_guide, u1, row, W, Gc, steps_c)
+    d0 = conditional[row * (W + 1) + col]
+    d1 = conditional[row * (W + 1) + col + 1]
+    f1 = ((u1 - d0) / (d1 - d0).clamp_min(1e-300)).clamp(0.0, 1.0)
+    # phi's sine and cosine in float32 (1e-7 error; rays are traced in float32 anyway), theta in
+    # float64: sin(theta) from cos(theta) loses precision near the poles.
+    phi = ((col + f1) * (TWO_PI / W)).to(torch.float32)
+    sin_t = torch.sqrt((1.0 - cos_t * cos_t).clamp_min(0.0))
+    a, b, z = sin_t * torch.cos(phi), sin_t * torch.sin(phi), cos_t
+    R = to_world
+    x = R[0] * a + R[1] * b + R[2] * z
+    y = R[3] * a + R[4] * b + R[5] * z
+    z = R[6] * a + R[7] * b + R[8] * z
+    pixel = row * W + col
+    pdf = pixel_pdf[pixel]
+    cos = x * n[:, 0] + y * n[:, 1] + z * n[:, 2]
+    ok = (cos > 0) & (pdf > 0)
+    weight = torch.where(ok, cos / torch.where(ok, pdf, 1.0), 0.0)
+    return torch.stack((x, y, z), 1), pixel, pdf, weight
 
 
 class EnvironmentSampler:
@@ -68,13 +114,26 @@ class EnvironmentSampler:
         cond = torch.cumsum(filled, 1) / filled.sum(1, keepdim=True)
         cond = torch.cat((torch.zeros(H, 1, dtype=torch.float64), cond), 1)
         cond[:, -1] = 1.0
-        # Rows stored end to end, row i shifted by 2 i so each row's range is disjoint.
-        self._row_shift = 2.0
-        self.conditional = (cond + self._row_shift * torch.arange(H, dtype=torch.float64)[:, None]).reshape(-1)
-        self._cond = cond
+        self.conditional = cond  # (H, W + 1)
+        m_guide, Gm, steps_m = fit_guide(self.marginal[None])
+        c_guide, Gc, steps_c = fit_guide(cond)
+        self._tables = (
+            self.marginal,
+            m_guide.reshape(-1),
+            cond.reshape(-1),
+            c_guide.reshape(-1),
+            self.cos_edges,
+            self.pixel_pdf,
+            env.to_world.reshape(-1).contiguous(),
+            (H, W, Gm, Gc, steps_m, steps_c),
+        )
 
     def sample(self, u: torch.Tensor, n: torch.Tensor) -> DirectionSample:
         """Sample one direction per row of ``u``.
+
+        Pixel (row, col) comes from inverting the marginal and then the row's conditional CDF
+        (guide tables make each inversion O(1) expected, with the same result as a binary search
+        over the whole CDF); the offset inside the pixel is linear in cos(theta) and phi.
 
         Args:
             u: (N, 2) float64 points in [0, 1)^2.
@@ -83,24 +142,10 @@ class EnvironmentSampler:
         Returns:
             A :class:`DirectionSample` of N directions; ``Le`` is the radiance of the chosen pixel.
         """
-        H, W = self.env.height, self.env.width
-        row = _invert_cdf(self.marginal, u[:, 0]).clamp_(0, H - 1)
-        c0, c1 = self.marginal[row], self.marginal[row + 1]
-        f0 = ((u[:, 0] - c0) / (c1 - c0).clamp_min(1e-300)).clamp_(0.0, 1.0)
-        e0 = self.cos_edges[row]
-        cos_t = e0 + f0 * (self.cos_edges[row + 1] - e0)
-
-        flat = _invert_cdf(self.conditional, u[:, 1], self._row_shift * row)
-        col = (flat - row * (W + 1)).clamp_(0, W - 1)
-        d0 = self._cond[row, col]
-        d1 = self._cond[row, col + 1]
-        f1 = ((u[:, 1] - d0) / (d1 - d0).clamp_min(1e-300)).clamp_(0.0, 1.0)
-        phi = (col + f1) * (TWO_PI / W)
-
-        wi = spherical_to_direction(cos_t, phi) @ self.env.to_world.T
-        pixel = row * W + col
-        pdf = self.pixel_pdf[pixel]
-        return DirectionSample(wi, pdf, cosine_weight(wi, n, pdf), self.env._flat_rgb[pixel])
+        u = u.to(torch.float64).contiguous()
+        n = n.to(torch.float64).contiguous()
+        wi, pixel, pdf, weight = _sample_pixels(u.shape[0], u, n, *self._tables)
+        return DirectionSample(wi, pdf, weight, self.env._flat_rgb.index_select(0, pixel))
 
     def pdf(self, wi: torch.Tensor, n: torch.Tensor | None = None) -> torch.Tensor:
         """Solid-angle pdf (N,) float64 of world directions (N, 3); ``n`` is unused."""
