@@ -62,6 +62,9 @@ ZUP = torch.tensor([0.0, 0.0, 1.0], dtype=F64)
 ZDOWN = torch.tensor([0.0, 0.0, -1.0], dtype=F64)
 TILTED = torch.nn.functional.normalize(torch.tensor([0.3, -0.5, 0.8], dtype=F64), dim=0)
 ONE_MINUS = 1.0 - 2.0**-53  # largest float64 below 1
+# |norm - 1| allowed for sampled directions: unit to far better than the float32 precision rays are
+# traced in (an implementation may evaluate phi's sine and cosine in float32: ~4e-8).
+UNIT_TOL = 1e-6
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -262,7 +265,8 @@ def cosine_sample_fn(sampler, n: torch.Tensor, seed: int):
 def test_cosine_chi2(normal: str) -> None:
     n = TILTED if normal == "tilted" else ZDOWN
     sampler = CosineSampler(make_env("gradient"))
-    # quad=16: horizon slivers without quadrature points hold ~n * 2e-8 samples (vs 0.02 at quad=8).
+    # quad=16: harness cells cut by the tilted horizon whose quadrature points all miss the lit side
+    # expect 7e-4 samples in total at this n (0.024 at quad=8), so the zero-expected check is safe.
     result = chi2_sphere_test(
         cosine_sample_fn(sampler, n, 1100 if normal == "tilted" else 1101), lambda w: sampler.pdf(w, expand(n, w.shape[0])),
         n_samples=N_SAMPLES, res=(32, 64), n_tests=N_CHI2, quad=16,
@@ -309,15 +313,15 @@ def _negative_case(case: str):
     """(sample(m), wrong pdf, harness quad) for a negative control."""
     if case in ("gradient-vs-amp0.45", "rotated-vs-y20", "sun-vs-brighter-row", "pole-vs-brighter", "hot-vs-neighbour"):
         name, wrong = {
-            "gradient-vs-amp0.45": ("gradient", EnvironmentMap(gradient_sky(amp=0.45))),
-            "rotated-vs-y20": ("rotated", EnvironmentMap(gradient_sky(), rotation_to_world("y", 20))),
-            "sun-vs-brighter-row": ("sun", EnvironmentMap(_sun_row4_brighter())),
-            "pole-vs-brighter": ("pole-top", EnvironmentMap(_pole_top_brighter())),
-            "hot-vs-neighbour": ("hot-pixel", EnvironmentMap(hot_pixel_map().roll(1, 1))),
+            "gradient-vs-amp0.45": ("gradient", lambda: EnvironmentMap(gradient_sky(amp=0.45))),
+            "rotated-vs-y20": ("rotated", lambda: EnvironmentMap(gradient_sky(), rotation_to_world("y", 20))),
+            "sun-vs-brighter-row": ("sun", lambda: EnvironmentMap(_sun_row4_brighter())),
+            "pole-vs-brighter": ("pole-top", lambda: EnvironmentMap(_pole_top_brighter())),
+            "hot-vs-neighbour": ("hot-pixel", lambda: EnvironmentMap(hot_pixel_map().roll(1, 1))),
         }[case]
-        sampler = EnvironmentSampler(make_env(name))
+        sampler = EnvironmentSampler(make_env(name))  # same sampler, seed and grid as test_env_chi2
         return (lambda m: sampler.sample(random_u(m, MAP_SEEDS[name]), expand(ZUP, m)).wi,
-                EnvironmentSampler(wrong).pdf, MAPS[name][2])
+                EnvironmentSampler(wrong()).pdf, MAPS[name][2])
     if case == "cosine-vs-normal-3deg":
         sampler = CosineSampler(make_env("gradient"))
         n2 = _tilt(TILTED, 3.0)
@@ -427,7 +431,7 @@ def test_halton_means_match_exact_expectations(kind: str) -> None:
     assert_unbiased(est, ref, z_max=5.0, what=f"Halton means ({kind})")
     # Power: the standard error of every column is far below any bias we care about.
     se = est.std(0) / math.sqrt(est.shape[0])
-    assert float(se.max()) < 2e-3, se
+    assert float(se.max()) < 5e-4, se  # i.e. an absolute bias of 2.5e-3 would give |z| > 5
 
 
 def test_halton_means_negative_control() -> None:
@@ -512,7 +516,7 @@ def test_black_map_pdf_zero_and_zero_weight() -> None:
         assert torch.equal(r.pdf, torch.zeros(n, dtype=F64))
         assert torch.equal(r.weight, torch.zeros(n, dtype=F64))
         assert torch.equal(r.Le, torch.zeros(n, 3))
-        assert bool(torch.isfinite(r.wi).all()) and float((r.wi.norm(dim=1) - 1).abs().max()) < 1e-12
+        assert bool(torch.isfinite(r.wi).all()) and float((r.wi.norm(dim=1) - 1).abs().max()) < UNIT_TOL
     # The mixture falls back to its other technique entirely.
     mix = MixtureSampler(sampler, CosineSampler(env), 0.5)
     assert mix.fraction == 0.0
@@ -550,7 +554,7 @@ def test_env_sample_pdf_and_le_agree_with_pdf_and_eval(name: str) -> None:
     assert int((~same_le).sum()) <= max_mismatch
     assert s.Le.dtype == torch.float32 and s.wi.dtype == F64
     # Unit directions; weight = max(0, cos) / pdf.
-    assert float((s.wi.norm(dim=1) - 1).abs().max()) < 1e-12
+    assert float((s.wi.norm(dim=1) - 1).abs().max()) < UNIT_TOL
     cos = s.wi @ TILTED  # (atol: the sign of a cosine within rounding of 0 is arbitrary)
     assert torch.allclose(s.weight, cos.clamp_min(0) / s.pdf, rtol=1e-12, atol=1e-10)
 
@@ -605,14 +609,15 @@ def test_env_extreme_u_gives_finite_samples_at_the_poles() -> None:
     m = u.shape[0]
     for normal in (ZUP, ZDOWN, TILTED):
         s = sampler.sample(u, expand(normal, m))
-        assert bool(torch.isfinite(s.wi).all()) and float((s.wi.norm(dim=1) - 1).abs().max()) < 1e-12
+        assert bool(torch.isfinite(s.wi).all()) and float((s.wi.norm(dim=1) - 1).abs().max()) < UNIT_TOL
         assert bool(torch.isfinite(s.pdf).all()) and bool((s.pdf > 0).all())
         assert bool(torch.isfinite(s.weight).all()) and bool((s.weight >= 0).all())
         assert torch.allclose(s.weight, (s.wi @ normal).clamp_min(0) / s.pdf, rtol=1e-12, atol=1e-10)
-        # Off the exact poles (where phi, hence the pixel within the row, is undefined) the
-        # returned pdf is that of the pixel the direction lies in.
-        off_pole = (s.wi[:, 0] != 0) | (s.wi[:, 1] != 0)
-        assert torch.equal(s.pdf[off_pole], sampler.pdf(s.wi[off_pole]))
+        # Off the exact poles (where phi, hence the pixel within the row, is undefined) and off the
+        # seam u1 -> 1 (see test_bug_env_u1_near_one_leaves_the_chosen_pixel) the returned pdf is
+        # that of the pixel the direction lies in.
+        inside = ((s.wi[:, 0] != 0) | (s.wi[:, 1] != 0)) & (u[:, 1] < 0.5)
+        assert torch.equal(s.pdf[inside], sampler.pdf(s.wi[inside]))
     s = sampler.sample(u, expand(ZDOWN, m))
     top, bottom = u[:, 0] == 0, u[:, 0] == ONE_MINUS
     assert torch.equal(s.wi[top], expand(ZUP, int(top.sum())))  # u0 = 0 is exactly the +Z pole
@@ -672,8 +677,8 @@ def test_env_phi_non_decreasing_in_u1_within_a_row(name: str) -> None:
         wi = sampler.sample(u, expand(ZUP, u.shape[0])).wi
         assert bool((env.pixel_index(wi) // W == row).all())
         _, phi = direction_to_spherical(wi)
-        # The last column's right edge is phi = 2 pi, which direction_to_spherical wraps to 0.
-        phi = torch.where((phi < 1e-9) & (u1 > 0.5), phi + 2 * math.pi, phi)
+        # The last column's right edge is phi = 2 pi, which direction_to_spherical wraps to ~0.
+        phi = torch.where((phi < 1e-3) & (u1 > 0.5), phi + 2 * math.pi, phi)
         assert bool((phi[1:] >= phi[:-1]).all()), f"phi decreases somewhere in row {row}"
 
 
@@ -824,7 +829,7 @@ def test_cosine_weight_is_exactly_pi() -> None:
     s = sampler.sample(u, normals)
     assert torch.equal(s.weight, torch.full((m,), math.pi, dtype=F64))
     cos = (s.wi * normals).sum(1)
-    assert bool((cos > 0).all()) and float((s.wi.norm(dim=1) - 1).abs().max()) < 1e-12
+    assert bool((cos > 0).all()) and float((s.wi.norm(dim=1) - 1).abs().max()) < UNIT_TOL
     assert torch.allclose(s.pdf, cos / math.pi, rtol=1e-9, atol=1e-15)
     assert torch.allclose(sampler.pdf(s.wi, normals), s.pdf, rtol=1e-9, atol=1e-15)
     assert torch.equal(s.Le, env.eval(s.wi))
@@ -850,21 +855,19 @@ def test_env_weight_on_constant_map_is_cos_over_pdf() -> None:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="EnvironmentSampler.sample: the per-row conditional CDFs are stored end to end with offset "
-    "2*row and searched with u[:,1] + 2*row; for u[:,1] > 1 - ulp(2*row)/2 the sum rounds to 2*row + 1 "
-    "(the row's terminal entry), searchsorted returns column W and the clamp picks column W-1. If that "
-    "pixel is black the sample has pdf 0, weight 0, Le 0 (a direction outside the support; the docstring "
-    "promises zero-width bins are never returned). Here row 5: u1 = 1 - 2**-53 .. 1 - 2**-50 all fail.",
+    reason="EnvironmentSampler.sample: for u[:,1] -> 1 the in-pixel offset f1 rounds to 1 and "
+    "phi = (col + f1) * 2 pi / W lands exactly on the chosen pixel's right edge (with phi in float32, "
+    "past it), which pixel_index/pdf/eval assign to the next pixel. The sample then reports the hot "
+    "pixel's pdf and Le for a direction that pdf() says is impossible (pdf 0, eval 0): a sample "
+    "outside its own support. Probability ~1e-16 per sample in float64, but deterministic here.",
 )
-@pytest.mark.parametrize("u1", [ONE_MINUS, 1 - 2.0**-50])
-def test_bug_env_u1_near_one_lands_in_black_pixel(u1: float) -> None:
-    rad = torch.zeros(8, 16, 3)
-    rad[5, 3] = 1.0  # single hot pixel, not in the last column, row > 0
-    env = EnvironmentMap(rad)
+def test_bug_env_u1_near_one_leaves_the_chosen_pixel() -> None:
+    env = EnvironmentMap(hot_pixel_map())  # hot pixel (3, 5) of 6 x 16, everything else black
     sampler = EnvironmentSampler(env)
-    s = sampler.sample(torch.tensor([[0.5, u1]], dtype=F64), expand(ZUP, 1))
-    assert int(env.pixel_index(s.wi)) == 5 * 16 + 3
-    assert float(s.pdf) > 0 and torch.equal(s.Le[0], torch.ones(3))
+    s = sampler.sample(torch.tensor([[0.5, ONE_MINUS]], dtype=F64), expand(ZUP, 1))
+    assert float(s.pdf) > 0 and torch.equal(s.Le[0], torch.tensor([3.0, 2.0, 1.0]))  # the hot pixel was chosen
+    assert int(env.pixel_index(s.wi)) == 3 * 16 + 5  # ... but the direction must lie in it
+    assert torch.equal(sampler.pdf(s.wi), s.pdf)
 
 
 def _trailing_black_rows_map() -> torch.Tensor:
@@ -909,12 +912,6 @@ def test_bug_env_u1_near_one_with_trailing_black_pixels() -> None:
     assert float(s.pdf) > 0 and bool((s.Le > 0).all())  # ... and a non-black pixel in it
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="EnvironmentMap validates radiance before casting to float32: a float64 map with finite values "
-    "above float32 max (3.4e38) is accepted and stored as Inf; EnvironmentSampler then has total = inf and "
-    "pdf = inf / inf = NaN everywhere (expected: ValueError naming the pixel, or a finite pdf).",
-)
 def test_bug_float64_map_overflowing_float32() -> None:
     rad = torch.ones(4, 8, 3, dtype=F64)
     rad[1, 2, 0] = 1e39

@@ -5,8 +5,10 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
+from .kernels import kernel
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
 from .sequences import make_sequence
 
@@ -65,6 +67,23 @@ def check_points(positions: torch.Tensor, normals: torch.Tensor) -> tuple[torch.
     return positions, normals / length[:, None]
 
 
+@kernel
+def _shifted_sums(values: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-point sums of ``d`` and ``d * d``, ``d = sum_s values * scale - shift`` per candidate.
+
+    Args:
+        values: (R, K, S, 3) float32 or float64 radiance of the S rays of K candidates.
+        scale: (R, K, S) float64 weights; shift: (R, 3) float64.
+
+    Returns:
+        Two (R, 3) float64 tensors.
+    """
+    # Channel first: with channel-major values (as the environment sampler's Le) every
+    # reduction reads contiguous memory.
+    d = (values.permute(3, 0, 1, 2).to(torch.float64) * scale).sum(3) - shift.T[:, :, None]  # (3, R, K)
+    return d.sum(2).T, (d * d).sum(2).T
+
+
 class _Moments:
     """Per-point float64 sums of candidate values, shifted by the first value for stability.
 
@@ -77,14 +96,27 @@ class _Moments:
         self.sum_sq = torch.zeros(n_points, 3, dtype=torch.float64)
         self.count = torch.zeros(n_points, dtype=torch.int64)
 
-    def add(self, rows: torch.Tensor, values: torch.Tensor) -> None:
-        """Add (R, K, 3) candidate values of points ``rows`` (R,) (first call sets the shift)."""
+    def add(self, rows: torch.Tensor, values: torch.Tensor, scale: torch.Tensor | None = None) -> None:
+        """Add the candidate values ``values * scale`` of points ``rows`` (first call sets the shift).
+
+        Args:
+            rows: (R,) int64 point ids.
+            values: (R, K, 3) candidate values, or (R, K, S, 3) values of S rays per candidate
+                (summed per candidate); float32 or float64.
+            scale: optional (R, K) or (R, K, S) float64 factors of ``values``.
+        """
+        if values.ndim == 3:
+            values = values[:, :, None]
+            scale = None if scale is None else scale[:, :, None]
+        R, K, S = values.shape[:3]
+        scale = torch.ones((), dtype=torch.float64).expand(R, K, S) if scale is None else scale.to(torch.float64)
+        first_value = (values[:, 0].to(torch.float64) * scale[:, 0, :, None]).sum(1)
         first = self.count[rows] == 0
-        self.shift[rows] = torch.where(first[:, None], values[:, 0], self.shift[rows])
-        d = values - self.shift[rows][:, None]
-        self.sum[rows] += d.sum(1)
-        self.sum_sq[rows] += (d * d).sum(1)
-        self.count[rows] += values.shape[1]
+        self.shift[rows] = torch.where(first[:, None], first_value, self.shift[rows])
+        s1, s2 = _shifted_sums(R * K * S, values, scale, self.shift[rows])
+        self.sum[rows] += s1
+        self.sum_sq[rows] += s2
+        self.count[rows] += K
 
     def mean_and_variance(self, divisor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Estimate ``sum / divisor`` (default: the count) and the variance of that mean."""
@@ -163,14 +195,69 @@ def gather_irradiance(
     tile = max(1, tile_rays // (M * S))
     for p0 in range(0, P, tile):
         rows = torch.arange(p0, min(P, p0 + tile))
+        R = len(rows)
         u = seq.sample(rows, torch.zeros_like(rows), M).reshape(-1, sampler.dims)  # (R*M, dims)
-        n = normals[rows].repeat_interleave(M, 0)  # (R*M, 3)
-        rec = sampler.sample(u, n)  # R*M*S rays
-        values = trace_values(scene, origins[rows].repeat_interleave(M * S, 0), rec.wi, rec.Le, rec.weight)
-        moments.add(rows, values.reshape(len(rows), M, S, 3).sum(2))
-        traced[rows] = (rec.weight > 0).reshape(len(rows), -1).sum(1)
+        rec = sampler.sample(u, normals[rows, None].expand(R, M, 3).reshape(-1, 3))  # R*M*S rays
+        idx, counts = traced_rays(rec.weight, R)
+        o, d = traced_origins(origins[rows], counts), traced_directions(rec.wi, idx)
+        Le, weight = shade(scene, idx, o, d, rec.Le, rec.weight)
+        moments.add(rows, Le.view(R, M, S, 3), weight.view(R, M, S))
+        traced[rows] = counts
     mean, var = moments.mean_and_variance()
     return GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time)
+
+
+def traced_rays(weight: torch.Tensor, groups: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rays to trace, those of positive weight, and their number in each group.
+
+    Args:
+        weight: (N,) float64 Monte Carlo weights.
+        groups: the rays form this many equal consecutive groups (e.g. one per point).
+
+    Returns:
+        ``(idx, counts)``: (n,) int64 increasing ray indices, (groups,) int64 traced rays per group.
+    """
+    idx = np.flatnonzero(weight.numpy() > 0)
+    bounds = np.searchsorted(idx, np.arange(groups + 1) * (weight.shape[0] // max(groups, 1)))
+    return torch.from_numpy(idx), torch.from_numpy(np.diff(bounds))
+
+
+def traced_origins(origins: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    """(n, 3) float32 origins of the traced rays: ``origins`` (R, 3) float32 repeated ``counts`` (R,) times."""
+    return torch.from_numpy(np.repeat(origins.numpy(), counts.numpy(), axis=0))
+
+
+def traced_directions(wi: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """(n, 3) float32 directions ``wi[idx]`` of the traced rays; ``wi`` (N, 3), ``idx`` (n,) int64."""
+    return torch.from_numpy(np.take(wi.numpy(), idx.numpy(), axis=0).astype(np.float32, copy=False))
+
+
+def shade(scene: Scene | None, idx: torch.Tensor, origins: torch.Tensor, directions: torch.Tensor, Le: torch.Tensor, weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Trace rays ``idx`` and fold their visibility into radiance and weight: value = ``L * w``.
+
+    Updates ``Le`` (emitting occluders) or ``weight`` (black ones) in place and returns both:
+    pass tensors the caller owns (a fresh sample record).
+
+    Args:
+        scene: occluders or ``None``.
+        idx: (n,) int64 indices of the traced rays among N.
+        origins: (n, 3) float32 offset origins and directions: (n, 3) unit directions of them.
+        Le: (N, 3) float32 predicted environment radiance; weight: (N,) float64 weights.
+
+    Returns:
+        ``(L, w)``: (N, 3) float32 and (N,) float64; ``w`` is 0 where a black occluder is hit,
+        ``L`` the occluder's radiance where an emitting one is (the inputs when nothing is hit).
+    """
+    if scene is None or idx.numel() == 0:
+        return Le, weight
+    if scene.emissive:
+        hit, Lhit = scene.hit_radiance(origins, directions)
+        hit = np.flatnonzero(hit.numpy())
+        Le[idx[hit]] = Lhit[hit]
+    else:
+        occluded = np.flatnonzero(scene.occluded(origins, directions).numpy())
+        weight[idx[occluded]] = 0.0
+    return Le, weight
 
 
 def trace_values(scene: Scene | None, origins: torch.Tensor, wi: torch.Tensor, Le: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -184,17 +271,6 @@ def trace_values(scene: Scene | None, origins: torch.Tensor, wi: torch.Tensor, L
     Returns:
         (N, 3) float64 values, 0 for untraced rays. A hit returns the occluder's radiance.
     """
-    values = torch.zeros(wi.shape[0], 3, dtype=torch.float64)
-    idx = torch.nonzero(weight > 0).squeeze(1)
-    if idx.numel() == 0:
-        return values
-    L = Le[idx]
-    if scene is not None:
-        o, d = origins[idx], wi[idx].to(torch.float32)
-        if scene.emissive:
-            hit, Lhit = scene.hit_radiance(o, d)
-            L = torch.where(hit[:, None] > 0, Lhit, L)
-        else:
-            L = L * (1 - scene.occluded(o, d))[:, None]
-    values[idx] = L.to(torch.float64) * weight[idx, None]
-    return values
+    idx, _ = traced_rays(weight)
+    L, w = shade(scene, idx, origins[idx].to(torch.float32), traced_directions(wi, idx), Le.clone(), weight.clamp_min(0.0))
+    return L.to(torch.float64) * w[:, None]

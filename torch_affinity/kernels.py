@@ -19,10 +19,20 @@ import warnings
 from typing import Callable
 
 import torch
+import torch.fx.experimental._config
 
 COMPILE_VARIABLE = "TORCH_AFFINITY_COMPILE"
 MIN_COMPILED_SIZE = 1 << 15
 """Rows below which a kernel runs eagerly."""
+
+
+_INDUCTOR_OPTIONS = {
+    # Indirect indices of these kernels are in range by construction (clamped): no bounds checks.
+    "assert_indirect_indexing": False,
+    # Compile in this process: a pool of compile workers would keep both cores busy for seconds
+    # after the first compilation, slowing everything that runs meanwhile.
+    "compile_threads": 1,
+}
 
 
 def compile_enabled() -> bool:
@@ -49,13 +59,16 @@ class Kernel:
     def compiled(self) -> Callable:
         """The compiled function (created lazily; compilation itself happens on its first call)."""
         if self._compiled is None:
-            self._compiled = torch.compile(self.fn, dynamic=True, fullgraph=True)
+            self._compiled = torch.compile(self.fn, dynamic=True, fullgraph=True, options=_INDUCTOR_OPTIONS)
         return self._compiled
 
     def __call__(self, rows: int, *args):
         if rows >= self.min_size and not self.failed and compile_enabled():
             try:
-                return self.compiled()(*args)
+                # No "duck" sizing: equal sizes at the first call (e.g. 1024 points x 1024
+                # candidates) would otherwise be assumed equal forever and force a recompile.
+                with torch.fx.experimental._config.patch(use_duck_shape=False):
+                    return self.compiled()(*args)
             except Exception as err:  # no compiler, unsupported backend, ...: stay eager
                 self.failed = True
                 warnings.warn(f"torch.compile failed for {self.__name__}, running it eagerly: {err}", RuntimeWarning, stacklevel=2)

@@ -88,11 +88,16 @@ class HaltonSequence:
         Returns:
             (P, count, dims) float64 in [0, 1).
         """
-        index = start[:, None] + torch.arange(count, dtype=torch.int64)  # (P, count)
-        table = self._points(int(index.max()) + 1 if index.numel() else 0)
+        if points.numel() == 0 or count == 0:
+            return torch.zeros(points.shape[0], count, self.dims, dtype=torch.float64)
         shift = torch.stack([hash_uniform(self.seed, 0, points, torch.zeros_like(points), d) for d in range(self.dims)], 1)
-        u = table[index] + shift[:, None, :]
-        return u - torch.floor(u)
+        first = int(start.min())
+        if int(start.max()) == first:  # all points at the same counter: one slice of the table
+            u = torch.add(self._points(first + count)[first : first + count], shift[:, None, :])
+        else:
+            index = start[:, None] + torch.arange(count, dtype=torch.int64)  # (P, count)
+            u = torch.add(self._points(int(index.max()) + 1)[index], shift[:, None, :])
+        return u.frac_()  # u - floor(u): both terms are in [0, 1)
 
 
 class RandomSequence:

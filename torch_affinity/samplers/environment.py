@@ -13,31 +13,28 @@ from .record import DirectionSample
 
 
 @kernel
-def _sample_pixels(
+def _choose_pixels(
     u: torch.Tensor,
-    n: torch.Tensor,
     marginal: torch.Tensor,
     marginal_guide: torch.Tensor,
     conditional: torch.Tensor,
     conditional_guide: torch.Tensor,
     cos_edges: torch.Tensor,
     pixel_pdf: torch.Tensor,
-    to_world: torch.Tensor,
     shape: tuple[int, int, int, int, int, int],
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Invert both CDFs and place the direction inside its pixel (one fused pass).
+    """Invert the marginal and the chosen row's conditional CDF; place the point in the pixel.
 
     Args:
-        u: (N, 2) float64 in [0, 1); n: (N, 3) float64 unit normals.
+        u: (N, 2) float64 in [0, 1).
         marginal: (H + 1,) float64 CDF over rows; conditional: (H * (W + 1),) float64 CDFs
             of the rows end to end; *_guide: their int32 guide tables (G_m + 1, H * (G_c + 1)).
         cos_edges: (H + 1,) float64 cos(theta) of the row edges; pixel_pdf: (H * W,) float64.
-        to_world: (9,) float64 row-major rotation from the map frame to the world.
         shape: ``(H, W, G_m, G_c, marginal steps, conditional steps)``.
 
     Returns:
-        ``(wi, pixel, pdf, weight)``: (N, 3) float64 world directions, (N,) int32 flat pixel
-        indices, (N,) float64 solid-angle pdf and cosine weight ``max(0, n . wi) / pdf``.
+        ``(cos_theta, phi, pixel, pdf)``: (N,) float64 map-frame angles (uniform in solid angle
+        inside the pixel), (N,) int32 flat pixel index, (N,) float64 solid-angle pdf.
     """
     H, W, Gm, Gc, steps_m, steps_c = shape
     u0, u1 = u[:, 0], u[:, 1]
@@ -50,21 +47,31 @@ def _sample_pixels(
     d0 = conditional[row * (W + 1) + col]
     d1 = conditional[row * (W + 1) + col + 1]
     f1 = ((u1 - d0) / (d1 - d0).clamp_min(1e-300)).clamp(0.0, 1.0)
-    # phi's sine and cosine in float32 (1e-7 error; rays are traced in float32 anyway), theta in
-    # float64: sin(theta) from cos(theta) loses precision near the poles.
-    phi = ((col + f1) * (TWO_PI / W)).to(torch.float32)
-    sin_t = torch.sqrt((1.0 - cos_t * cos_t).clamp_min(0.0))
-    a, b, z = sin_t * torch.cos(phi), sin_t * torch.sin(phi), cos_t
-    R = to_world
-    x = R[0] * a + R[1] * b + R[2] * z
-    y = R[3] * a + R[4] * b + R[5] * z
-    z = R[6] * a + R[7] * b + R[8] * z
     pixel = row * W + col
-    pdf = pixel_pdf[pixel]
+    return cos_t, (col + f1) * (TWO_PI / W), pixel, pixel_pdf[pixel]
+
+
+@kernel
+def _directions(cos_t: torch.Tensor, phi: torch.Tensor, pdf: torch.Tensor, n: torch.Tensor, to_world: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """World directions and cosine weights (elementwise: a separate kernel, so it vectorizes).
+
+    Args:
+        cos_t, phi: (N,) float64 map-frame angles; pdf: (N,) float64 solid-angle pdf.
+        n: (N, 3) float64 unit normals; to_world: (9,) float64 row-major map-to-world rotation.
+
+    Returns:
+        ``(wi, weight)``: (N, 3) float64 unit directions, (N,) float64 ``max(0, n . wi) / pdf``
+        (0 where the cosine or the pdf is not positive).
+    """
+    sin_t = torch.sqrt((1.0 - cos_t * cos_t).clamp_min(0.0))
+    a, b, c = sin_t * torch.cos(phi), sin_t * torch.sin(phi), cos_t
+    R = to_world
+    x = R[0] * a + R[1] * b + R[2] * c
+    y = R[3] * a + R[4] * b + R[5] * c
+    z = R[6] * a + R[7] * b + R[8] * c
     cos = x * n[:, 0] + y * n[:, 1] + z * n[:, 2]
     ok = (cos > 0) & (pdf > 0)
-    weight = torch.where(ok, cos / torch.where(ok, pdf, 1.0), 0.0)
-    return torch.stack((x, y, z), 1), pixel, pdf, weight
+    return torch.stack((x, y, z), 1), torch.where(ok, cos / torch.where(ok, pdf, 1.0), 0.0)
 
 
 class EnvironmentSampler:
@@ -124,9 +131,10 @@ class EnvironmentSampler:
             c_guide.reshape(-1),
             self.cos_edges,
             self.pixel_pdf,
-            env.to_world.reshape(-1).contiguous(),
             (H, W, Gm, Gc, steps_m, steps_c),
         )
+        self._to_world = env.to_world.reshape(-1).contiguous()
+        self._rgb_channels = env._flat_rgb.T.contiguous()  # (3, H*W): Le is gathered channel-major
 
     def sample(self, u: torch.Tensor, n: torch.Tensor) -> DirectionSample:
         """Sample one direction per row of ``u``.
@@ -140,12 +148,15 @@ class EnvironmentSampler:
             n: (N, 3) float64 unit normals (for the cosine weight only).
 
         Returns:
-            A :class:`DirectionSample` of N directions; ``Le`` is the radiance of the chosen pixel.
+            A :class:`DirectionSample` of N directions; ``Le`` is the radiance of the chosen pixel
+            (a channel-major view: per-point sums over candidates then read contiguous memory).
         """
         u = u.to(torch.float64).contiguous()
         n = n.to(torch.float64).contiguous()
-        wi, pixel, pdf, weight = _sample_pixels(u.shape[0], u, n, *self._tables)
-        return DirectionSample(wi, pdf, weight, self.env._flat_rgb.index_select(0, pixel))
+        N = u.shape[0]
+        cos_t, phi, pixel, pdf = _choose_pixels(N, u, *self._tables)
+        wi, weight = _directions(N, cos_t, phi, pdf, n, self._to_world)
+        return DirectionSample(wi, pdf, weight, self._rgb_channels.index_select(1, pixel).T)
 
     def pdf(self, wi: torch.Tensor, n: torch.Tensor | None = None) -> torch.Tensor:
         """Solid-angle pdf (N,) float64 of world directions (N, 3); ``n`` is unused."""
