@@ -850,18 +850,10 @@ def test_env_weight_on_constant_map_is_cos_over_pdf() -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# Library bugs (strict xfail: they start passing, and so fail, once fixed)
+# Edge cases of the CDF inversion at u -> 1 (once bugs, now regression tests)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="EnvironmentSampler.sample: for u[:,1] -> 1 the in-pixel offset f1 rounds to 1 and "
-    "phi = (col + f1) * 2 pi / W lands exactly on the chosen pixel's right edge (with phi in float32, "
-    "past it), which pixel_index/pdf/eval assign to the next pixel. The sample then reports the hot "
-    "pixel's pdf and Le for a direction that pdf() says is impossible (pdf 0, eval 0): a sample "
-    "outside its own support. Probability ~1e-16 per sample in float64, but deterministic here.",
-)
-def test_bug_env_u1_near_one_leaves_the_chosen_pixel() -> None:
+def test_env_u1_near_one_stays_in_the_chosen_pixel() -> None:
     env = EnvironmentMap(hot_pixel_map())  # hot pixel (3, 5) of 6 x 16, everything else black
     sampler = EnvironmentSampler(env)
     s = sampler.sample(torch.tensor([[0.5, ONE_MINUS]], dtype=F64), expand(ZUP, 1))
@@ -878,28 +870,16 @@ def _trailing_black_rows_map() -> torch.Tensor:
     return rad
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="EnvironmentSampler.__init__: marginal = cumsum(row_mass) / total and only marginal[-1] is "
-    "forced to 1; the cumulative sum at the last non-black row rounds to 0.9999999999999998 (not 1), so "
-    "the trailing black rows get a bin [0.9999999999999998, 1) of nonzero width and u[:,0] there selects "
-    "black row 24: pdf 0, weight 0, a direction where the map is black.",
-)
-def test_bug_env_u0_near_one_with_trailing_black_rows() -> None:
+def test_env_u0_near_one_with_trailing_black_rows() -> None:
     env = EnvironmentMap(_trailing_black_rows_map())
     sampler = EnvironmentSampler(env)
-    s = sampler.sample(torch.tensor([[ONE_MINUS, 0.5]], dtype=F64), expand(ZDOWN, 1))
+    # Row 11 lies just above the horizon (theta 79-86 deg): a +Z normal sees it.
+    s = sampler.sample(torch.tensor([[ONE_MINUS, 0.5]], dtype=F64), expand(ZUP, 1))
     assert int(env.pixel_index(s.wi)) // env.width == 11  # the last non-black row
     assert float(s.pdf) > 0 and float(s.weight) > 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="Same rounding in the conditional CDFs: cond = cumsum(mass) / sum(mass) with only the last "
-    "entry forced to 1; in row 0 of this map the entry after the last non-black pixel is "
-    "0.9999999999999999, so u[:,1] = 1 - 2**-53 selects a trailing black pixel (pdf 0, Le 0).",
-)
-def test_bug_env_u1_near_one_with_trailing_black_pixels() -> None:
+def test_env_u1_near_one_with_trailing_black_pixels() -> None:
     H, W = 4, 18
     _, ph = _centres(H, W)
     L = torch.ones(H, W, dtype=F64)

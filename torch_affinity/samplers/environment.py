@@ -12,6 +12,24 @@ from ..warp import TWO_PI
 from .record import DirectionSample
 
 
+INSIDE = 1.0 - 2.0**-32
+"""Largest offset inside a pixel: a direction at offset 1 would round onto the next pixel's edge.
+Moves at most 2^-32 of a pixel's probability by less than its width: no measurable bias."""
+
+
+def cdf_rows(mass: torch.Tensor) -> torch.Tensor:
+    """CDFs (C, B + 1) float64 of non-negative masses (C, B), one per row (rows of zero mass uniform).
+
+    Every entry after a row's last positive bin is exactly 1, so rounding in the cumulative sum
+    can never leave a trailing bin of zero mass with a positive width.
+    """
+    B = mass.shape[1]
+    filled = torch.where(mass.sum(1, keepdim=True) > 0, mass, torch.ones_like(mass))
+    cdf = torch.cat((torch.zeros(mass.shape[0], 1, dtype=torch.float64), torch.cumsum(filled, 1) / filled.sum(1, keepdim=True)), 1)
+    last = torch.where(filled > 0, torch.arange(1, B + 1), torch.zeros(B, dtype=torch.int64)).amax(1, keepdim=True)
+    return torch.where(torch.arange(B + 1) >= last, torch.ones_like(cdf), cdf)
+
+
 @kernel
 def _choose_pixels(
     u: torch.Tensor,
@@ -40,13 +58,14 @@ def _choose_pixels(
     u0, u1 = u[:, 0], u[:, 1]
     row = invert_cdf(marginal, marginal_guide, u0, 0, H, Gm, steps_m)
     c0, c1 = marginal[row], marginal[row + 1]
-    f0 = ((u0 - c0) / (c1 - c0).clamp_min(1e-300)).clamp(0.0, 1.0)
+    # The bottom row may reach the pole: no row lies beyond it.
+    f0 = ((u0 - c0) / (c1 - c0).clamp_min(1e-300)).clamp(0.0, 1.0).clamp(max=torch.where(row == H - 1, 1.0, INSIDE))
     e0 = cos_edges[row]
     cos_t = e0 + f0 * (cos_edges[row + 1] - e0)
     col = invert_cdf(conditional, conditional_guide, u1, row, W, Gc, steps_c)
     d0 = conditional[row * (W + 1) + col]
     d1 = conditional[row * (W + 1) + col + 1]
-    f1 = ((u1 - d0) / (d1 - d0).clamp_min(1e-300)).clamp(0.0, 1.0)
+    f1 = ((u1 - d0) / (d1 - d0).clamp_min(1e-300)).clamp(0.0, INSIDE)
     pixel = row * W + col
     return cos_t, (col + f1) * (TWO_PI / W), pixel, pixel_pdf[pixel]
 
@@ -108,19 +127,9 @@ class EnvironmentSampler:
         mass = lum * omega_row[:, None]  # (H, W)
         row_mass = mass.sum(1)  # (H,)
         self.total = float(row_mass.sum())  # integral of luminance over the sphere
-        zero = torch.zeros(1, dtype=torch.float64)
-        if self.total > 0:
-            self.pixel_pdf = (lum / self.total).reshape(-1)  # (H*W,) solid-angle pdf
-            self.marginal = torch.cat((zero, torch.cumsum(row_mass, 0) / self.total))
-            self.marginal[-1] = 1.0
-        else:
-            self.pixel_pdf = torch.zeros(H * W, dtype=torch.float64)
-            self.marginal = torch.linspace(0.0, 1.0, H + 1, dtype=torch.float64)
-        # One conditional CDF per row; rows of zero mass uniform (never chosen anyway).
-        filled = torch.where(row_mass[:, None] > 0, mass, torch.ones_like(mass))
-        cond = torch.cumsum(filled, 1) / filled.sum(1, keepdim=True)
-        cond = torch.cat((torch.zeros(H, 1, dtype=torch.float64), cond), 1)
-        cond[:, -1] = 1.0
+        self.pixel_pdf = (lum / self.total).reshape(-1) if self.total > 0 else torch.zeros(H * W, dtype=torch.float64)
+        self.marginal = cdf_rows(row_mass[None])[0]  # (H + 1,); uniform for a black map
+        cond = cdf_rows(mass)  # one conditional CDF per row (H, W + 1)
         self.conditional = cond  # (H, W + 1)
         m_guide, Gm, steps_m = fit_guide(self.marginal[None])
         c_guide, Gc, steps_c = fit_guide(cond)
