@@ -181,21 +181,21 @@ def test_zero_ratings_give_a_min_of_the_finest_non_empty_level(height: int, leve
     assert abs(float(amap.affinity(slot, d0)) - max(MIN_AFFINITY, min(1.0, 1 / (tol * height**2)))) <= TOL
     heights = level_heights(height, levels)
     gen = torch.Generator().manual_seed(height)
+    queries = random_directions(2000, gen)
+    got = amap.affinity(torch.zeros(2000, dtype=torch.int64), queries)
     seen_levels = set()
-    for _ in range(2000):
-        d = random_directions(1, gen)
+    for d, g in zip(queries.tolist(), got.tolist()):
         answer = None
         for k in range(levels):
-            if ref.pixel(k, d[0].tolist()) == ref.pixel(k, d0[0].tolist()):
+            if ref.pixel(k, d) == ref.pixel(k, d0[0].tolist()):
                 answer = k
                 break
-        got = float(amap.affinity(slot, d))
         if answer is None:
-            assert got == 1.0  # empty at every level
+            assert g == 1.0  # empty at every level
         else:
             seen_levels.add(answer)
             h = heights[answer]
-            assert abs(got - max(MIN_AFFINITY, min(1.0, 1 / (tol * h * h)))) <= TOL, (answer, got)
+            assert abs(g - max(MIN_AFFINITY, min(1.0, 1 / (tol * h * h)))) <= TOL, (answer, g)
     assert len(seen_levels) >= levels - 1, seen_levels  # most levels answered some query
 
 
@@ -398,7 +398,15 @@ def test_precomputed_pixels_give_the_same_answers() -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [dict(tol=-1.0), dict(tol=float("nan")), dict(tol=float("inf")), dict(prior=-0.5), dict(prior=float("nan")), dict(height=0), dict(levels=0)],
+    [
+        dict(tol=-1.0),
+        dict(tol=float("nan")),
+        dict(tol=float("inf")),
+        dict(prior=-0.5),
+        dict(prior=float("nan")),
+        dict(height=0),
+        dict(levels=0),
+    ],
 )
 def test_bad_parameters_are_rejected(kwargs) -> None:
     args = dict(n_slots=1, height=8, levels=3, tol=1.0, prior=1.0)

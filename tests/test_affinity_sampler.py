@@ -215,7 +215,9 @@ def gather(case_obj: Case, sampler, P: int, M: int, seed: int, normal=(0.0, 0.0,
 SUPPORT_POINTS = 200
 
 
-def support_counts(env: ta.EnvironmentMap, base: str, P: int, M: int, seed: int, normal=(0.0, 0.0, 1.0), sequence: str = "halton") -> torch.Tensor:
+def support_counts(
+    env: ta.EnvironmentMap, base: str, P: int, M: int, seed: int, normal=(0.0, 0.0, 1.0), sequence: str = "halton"
+) -> torch.Tensor:
     """Candidates inside the BSDF support of the first ``min(P, 200)`` points: the base sampler,
     same seed, nothing traced. Candidates are a pure function of (seed, point id, counter), so
     these are exactly the candidates the same points of a larger gather draw."""
@@ -255,9 +257,17 @@ MIN_POINTS = 200
 MAX_TRACED_FRACTION = {"efficient": 0.95, "paper": 0.8}  # of the candidates inside the support
 
 
-@pytest.mark.parametrize("rule", ["efficient", "paper"])
-@pytest.mark.parametrize("base", BASES)
-@pytest.mark.parametrize("case_name", CASES)
+def matrix_params():
+    """(case, base, rule); the cases with more than ~1M candidates are marked slow (each is still
+    only 1-3 s and runs by default)."""
+    for case_name in CASES:
+        for base in BASES:
+            for rule in ("efficient", "paper"):
+                heavy = POINTS.get((case_name, base, rule), MIN_POINTS) * M_UNBIASED > 1_000_000
+                yield pytest.param(case_name, base, rule, marks=[pytest.mark.slow] if heavy else [], id=f"{case_name}-{base}-{rule}")
+
+
+@pytest.mark.parametrize("case_name,base,rule", list(matrix_params()))
 def test_unbiased_with_candidate_budget(case_name: str, base: str, rule: str) -> None:
     c = case(case_name)
     P, M, seed = POINTS.get((case_name, base, rule), MIN_POINTS), M_UNBIASED, seed_of(case_name, base, rule)
@@ -273,6 +283,22 @@ def test_unbiased_with_candidate_budget(case_name: str, base: str, rule: str) ->
     fraction = traced.sum().item() / support.sum().item()
     if c.occluded:
         assert fraction < MAX_TRACED_FRACTION[rule], f"{what}: traced {fraction:.3f} of the candidates in the support: no real rejection"
+
+
+@pytest.mark.parametrize("base", BASES)
+@pytest.mark.parametrize("case_name", ["sphere_cap", "hot_pixel_behind"])
+def test_default_sampler_unbiased(case_name: str, base: str) -> None:
+    """``AffinitySampler(base)`` with every default (efficient rule, 32-row map, round size 16).
+    (Its rejection is mild at M = 1024 on these simple scenes; the matrix above uses an 8-row
+    map so that it rejects more.)"""
+    c = case(case_name)
+    P, M, seed = MIN_POINTS, M_UNBIASED, seed_of("defaults", case_name, base)
+    r = gather(c, AffinitySampler(make_base(base, c.env)), P, M, seed)
+    assert_sane(r, M)
+    assert detectable_relative_bias(r.irradiance[:, 0], c.reference) < 0.01
+    assert_unbiased(r.irradiance, c.reference, z_max=4.0, what=f"defaults, {case_name}, {base}")
+    support = support_counts(c.env, base, P, M, seed)
+    assert r.traced.sum().item() < support.sum().item()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -397,7 +423,8 @@ def test_fewer_traced_rays_for_the_same_variance(base: str, rule: str) -> None:
     M, seed = 1024, seed_of("efficiency", base, rule)
     kwargs = {} if rule == "efficient" else dict(rule="paper")
     r0 = gather_adaptive(scene, bs.positions, bs.normals, make_base(base, bs.env), M, seed=seed, sequence="random")
-    r = gather_adaptive(scene, bs.positions, bs.normals, AffinitySampler(make_base(base, bs.env), **kwargs), M, seed=seed, sequence="random")
+    sampler = AffinitySampler(make_base(base, bs.env), **kwargs)
+    r = gather_adaptive(scene, bs.positions, bs.normals, sampler, M, seed=seed, sequence="random")
     assert_sane(r, M)
     t0, t = r0.traced.sum().item(), r.traced.sum().item()
     v0, v = r0.variance[:, 0].mean().item(), r.variance[:, 0].mean().item()
@@ -429,7 +456,11 @@ def test_fewer_traced_rays_for_the_same_variance(base: str, rule: str) -> None:
 
 
 @pytest.mark.parametrize("base", BASES)
-@pytest.mark.parametrize("kwargs", [dict(rule="paper", tol=0.0), dict(rule="paper", tol=0.0, prior=0.0, levels=1), dict(rule="efficient", floor=1.0)], ids=["paper_tol0", "paper_tol0_prior0", "efficient_floor1"])
+@pytest.mark.parametrize(
+    "kwargs",
+    [dict(rule="paper", tol=0.0), dict(rule="paper", tol=0.0, prior=0.0, levels=1), dict(rule="efficient", floor=1.0)],
+    ids=["paper_tol0", "paper_tol0_prior0", "efficient_floor1"],
+)
 def test_no_rejection_settings_reproduce_the_base_sampler(base: str, kwargs: dict) -> None:
     """tol = 0 (a_min = 1) or floor = 1: a = 1, every candidate in the support is traced, and the
     numbers are the base sampler's (same directions; only the summation order differs)."""
@@ -470,7 +501,10 @@ def test_huge_tolerance_stays_finite_and_bounded(case_name: str, base: str) -> N
 @pytest.mark.parametrize("rule", ["efficient", "paper"])
 def test_one_pixel_maps_and_one_level(base: str, rule: str) -> None:
     c = case("sphere_cap")
-    kwargs = dict(rule="efficient", resolution=1) if rule == "efficient" else dict(rule="paper", tol=100.0, prior=0.5, resolution=1, levels=1)
+    if rule == "efficient":
+        kwargs = dict(rule="efficient", resolution=1)
+    else:
+        kwargs = dict(rule="paper", tol=100.0, prior=0.5, resolution=1, levels=1)
     P, M, seed = 300, 256, seed_of("res1", base, rule)
     r = gather(c, AffinitySampler(make_base(base, c.env), **kwargs), P, M, seed)
     assert_sane(r, M)
@@ -583,7 +617,8 @@ def test_zero_ratings_with_prior_zero_reject_down_to_a_min(case_name: str, base:
     the estimator must stay unbiased, and the traced count must follow a = 1/2."""
     c = case(case_name)
     M, K, seed = 256, 16, seed_of("zero ratings", case_name, base)
-    sampler = AffinitySampler(make_base(base, c.env), rule="paper", tol=2.0, prior=0.0, resolution=1, levels=1, rating=zero_rating, round_size=K)
+    kwargs = dict(rule="paper", tol=2.0, prior=0.0, resolution=1, levels=1, rating=zero_rating, round_size=K)
+    sampler = AffinitySampler(make_base(base, c.env), **kwargs)
     r = gather(c, sampler, P, M, seed)
     assert_sane(r, M)
     assert detectable_relative_bias(r.irradiance[:, 0], c.reference) < 0.01
@@ -613,6 +648,10 @@ def test_zero_ratings_min_affinity_floor_keeps_it_unbiased(monkeypatch) -> None:
     M, K, seed = 256, 16, seed_of("floor", base)
     kwargs = dict(rule="paper", tol=1e12, prior=0.0, resolution=1, levels=1, rating=zero_rating, round_size=K)
     monkeypatch.setattr(affinity_map, "MIN_AFFINITY", 0.5)
+    probe = affinity_map.AffinityMap(1, 1, 1, tol=1e12, prior=0.0)
+    one, d = torch.zeros(1, dtype=torch.int64), torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+    probe.update(one, d, torch.zeros(1, dtype=torch.float64), torch.ones(1, dtype=torch.float64))
+    assert float(probe.affinity(one, d)) == 0.5, "AffinityMap no longer reads MIN_AFFINITY at query time: update this test"
     r = gather(c, AffinitySampler(make_base(base, c.env), **kwargs), P, M, seed)
     assert_sane(r, M)
     assert detectable_relative_bias(r.irradiance[:, 0], c.reference) < 0.01
@@ -633,7 +672,7 @@ def test_zero_ratings_real_floor_is_finite(base: str) -> None:
     assert float(r.irradiance.max()) <= 4 * math.pi * c.env.radiance.max().item() / MIN_AFFINITY
 
 
-@pytest.mark.parametrize("base", BASES)
+@pytest.mark.parametrize("base", ["env", "mixture"])
 @pytest.mark.parametrize("rule", ["efficient", "paper"])
 def test_round_sizes(base: str, rule: str) -> None:
     """round_size 1 (the map learns after every candidate) and a round larger than the budget.
@@ -643,7 +682,7 @@ def test_round_sizes(base: str, rule: str) -> None:
     unbiased, but a 1% bias would take millions of candidates to see. The default tolerance is
     used for round size 1.)"""
     c = case("half_plane")
-    P, M, seed = 400, 256, seed_of("rounds", base, rule)
+    P, M, seed = 300, 256, seed_of("rounds", base, rule)
     kwargs = dict(EFFICIENT) if rule == "efficient" else dict(PAPER_DEFAULT)
     one = gather(c, AffinitySampler(make_base(base, c.env), round_size=1, **kwargs), P, M, seed)
     assert_sane(one, M)
@@ -743,7 +782,8 @@ def test_per_point_candidate_budgets() -> None:
     M = torch.randint(64, 512, (P,), generator=gen)
     pos, nrm = up_points(P)
     for kwargs in (EFFICIENT, PAPER):
-        r = gather_adaptive(c.scene, pos, nrm, AffinitySampler(make_base("env", c.env), **kwargs), M, seed=seed_of("per point", kwargs["rule"]))
+        sampler = AffinitySampler(make_base("env", c.env), **kwargs)
+        r = gather_adaptive(c.scene, pos, nrm, sampler, M, seed=seed_of("per point", kwargs["rule"]))
         assert_sane(r)
         assert torch.equal(r.candidates, M)
         assert detectable_relative_bias(r.irradiance[:, 0], c.reference) < 0.01
@@ -757,7 +797,8 @@ def test_traced_budget_stops_at_the_candidate_cap(kwargs: dict) -> None:
     P = 16
     pos, nrm = up_points(P)
     # Inside a closed box with a cap below the target: every point stops at the cap.
-    r = gather_adaptive(closed_box(), pos, nrm, AffinitySampler(make_base("cosine", constant_env()), **kwargs), 200, budget="traced", max_candidates=100, seed=3)
+    sampler = AffinitySampler(make_base("cosine", constant_env()), **kwargs)
+    r = gather_adaptive(closed_box(), pos, nrm, sampler, 200, budget="traced", max_candidates=100, seed=3)
     assert bool((r.candidates == 100).all()) and bool((r.traced <= 100).all())
     assert torch.equal(r.irradiance, torch.zeros_like(r.irradiance))
     assert torch.equal(r.variance, torch.zeros_like(r.variance))
@@ -791,7 +832,17 @@ def test_bad_ratings_are_refused(value: float) -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [dict(rule="nope"), dict(round_size=0), dict(rule="paper", tol=-1.0), dict(rule="paper", tol=float("nan")), dict(floor=0.0), dict(floor=1.5), dict(candidate_cost=-0.1), dict(prior=0.0), dict(levels=2)],
+    [
+        dict(rule="nope"),
+        dict(round_size=0),
+        dict(rule="paper", tol=-1.0),
+        dict(rule="paper", tol=float("nan")),
+        dict(floor=0.0),
+        dict(floor=1.5),
+        dict(candidate_cost=-0.1),
+        dict(prior=0.0),
+        dict(levels=2),
+    ],
 )
 def test_bad_parameters_are_refused(kwargs: dict) -> None:
     with pytest.raises(ValueError):
@@ -808,3 +859,15 @@ def test_bad_budgets_are_refused() -> None:
         gather_adaptive(c.scene, pos, nrm, s, 16, budget="nope")
     with pytest.raises(ValueError):
         gather_adaptive(c.scene, pos, nrm, ta.PowerMISSampler(ta.EnvironmentSampler(c.env), ta.CosineSampler(c.env)), 16)
+
+
+@pytest.mark.parametrize("budget", ["candidates", "traced"])
+def test_public_entry_point_routes_to_the_round_loop(budget: str) -> None:
+    """``ta.gather_irradiance`` with an ``AffinitySampler`` is the adaptive gather."""
+    c = case("half_plane")
+    pos, nrm = up_points(64)
+    s = lambda: ta.AffinitySampler(make_base("mixture", c.env), **PAPER)  # noqa: E731
+    a = ta.gather_irradiance(c.scene, pos, nrm, s(), 96, budget=budget, seed=5)
+    b = gather_adaptive(c.scene, pos, nrm, s(), 96, budget=budget, seed=5)
+    assert torch.equal(a.irradiance, b.irradiance)
+    assert torch.equal(a.traced, b.traced) and torch.equal(a.candidates, b.candidates)

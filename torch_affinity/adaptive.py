@@ -18,13 +18,12 @@ traced rays then update the rule's state. Budgets:
 
 from __future__ import annotations
 
-import math
 import time
 
 import torch
 
 from .envmap import luminance
-from .gather import GatherResult, check_points
+from .gather import GatherResult, _Moments, check_points, shade, traced_directions, traced_origins, traced_rays
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
 from .sequences import RandomSequence, make_sequence
 
@@ -33,32 +32,6 @@ PILOT_SEED = 0x5BD1E995
 
 ROULETTE_STREAM = 7
 """Stream of the roulette uniforms: independent of every direction dimension (DESIGN.md 4)."""
-
-
-class _MaskedMoments:
-    """Per-point float64 sums of counted candidate values, shifted by the first value."""
-
-    def __init__(self, n: int) -> None:
-        self.shift = torch.zeros(n, 3, dtype=torch.float64)
-        self.sum = torch.zeros(n, 3, dtype=torch.float64)
-        self.sum_sq = torch.zeros(n, 3, dtype=torch.float64)
-        self.count = torch.zeros(n, dtype=torch.int64)
-
-    def add(self, rows: torch.Tensor, values: torch.Tensor, counted: torch.Tensor) -> None:
-        """Add (R, K, 3) values where ``counted`` (R, K) is set; the first call sets the shift."""
-        first = self.count[rows] == 0
-        self.shift[rows] = torch.where(first[:, None], values[:, 0], self.shift[rows])
-        d = (values - self.shift[rows][:, None]) * counted[..., None]
-        self.sum[rows] += d.sum(1)
-        self.sum_sq[rows] += (d * d).sum(1)
-        self.count[rows] += counted.sum(1)
-
-    def mean_and_variance(self) -> tuple[torch.Tensor, torch.Tensor]:
-        m = self.count.to(torch.float64)[:, None]
-        mean = torch.where(m > 0, self.shift + self.sum / m.clamp_min(1), torch.zeros_like(self.sum))
-        centred = (self.sum_sq - self.sum * self.sum / m.clamp_min(1)).clamp_min(0.0)
-        var = torch.where(m > 1, centred / (m - 1).clamp_min(1) / m.clamp_min(1), torch.full_like(self.sum, math.inf))
-        return mean, var
 
 
 def gather_adaptive(
@@ -73,7 +46,7 @@ def gather_adaptive(
     seed: int = 0,
     sequence: str = "halton",
     ray_epsilon: float = DEFAULT_RAY_EPSILON,
-    tile_points: int = 1024,
+    tile_points: int | None = None,
 ) -> GatherResult:
     """Gather with an :class:`~torch_affinity.samplers.AffinitySampler` (or a base sampler, a = 1).
 
@@ -88,7 +61,7 @@ def gather_adaptive(
         max_candidates: cap on candidates per point for ``"traced"`` and ``"predicted"``
             (default ``64 * rays``).
         seed, sequence, ray_epsilon: as in :func:`~torch_affinity.gather_irradiance`.
-        tile_points: points whose maps are held at once.
+        tile_points: points whose maps are held at once (default: about 2^16 candidates a round).
 
     Returns:
         A :class:`~torch_affinity.gather.GatherResult`.
@@ -117,13 +90,15 @@ def gather_adaptive(
         raise ValueError("adaptive gathering needs one ray per candidate")
     rule = getattr(sampler, "rule", None)
     K = (getattr(sampler, "round_size", None) or int(target.max())) if P else 1
+    tile_points = tile_points or max(1, (1 << 16) // K)
     cap = torch.full((P,), max_candidates or 0, dtype=torch.int64) if max_candidates else 64 * target
     start_time = time.perf_counter()
     directions = make_sequence(sequence, sampler.dims, seed)
     roulette = RandomSequence(1, seed, ROULETTE_STREAM)
     origins = offset_origins(positions, normals, ray_epsilon)
-    moments = _MaskedMoments(P)
+    moments = _Moments(P)
     traced = torch.zeros(P, dtype=torch.int64)
+    j = torch.arange(K)
     for p0 in range(0, P, tile_points):
         rows = torch.arange(p0, min(P, p0 + tile_points))
         R = len(rows)
@@ -134,45 +109,31 @@ def gather_adaptive(
         goal, limit = target[rows], cap[rows]
         active = torch.arange(R)
         while active.numel():
-            ra = rows[active]
+            A, ra = active.numel(), rows[active]
             u = directions.sample(ra, done[active], K).reshape(-1, sampler.dims)  # (A*K, dims)
-            n = normals[ra].repeat_interleave(K, 0)
-            rec = sampler.sample(u, n)
-            slots = active.repeat_interleave(K)
-            support = rec.weight > 0
-            a = torch.ones_like(rec.weight)
-            if rule is not None:
-                idx = torch.nonzero(support).squeeze(1)
-                a[idx] = rule.accept(slots[idx], rec.wi[idx])
+            rec = sampler.sample(u, normals[ra, None].expand(A, K, 3).reshape(-1, 3))
+            slots = active.repeat_interleave(K)  # (A*K,) map of each candidate
+            a = rule.accept(slots, rec.wi) if rule is not None else torch.ones_like(rec.weight)
             xi = roulette.sample(ra, done[active], K).reshape(-1)
-            keep = (support & (xi < a)).reshape(-1, K)  # (A, K)
-            j = torch.arange(K)
+            keep = ((rec.weight > 0) & (xi < a)).reshape(A, K)
             if budget == "candidates":
                 counted = j[None] < (goal[active] - done[active])[:, None]
-            else:
+            else:  # stop at the goal-th traced ray, and at the cap
                 before = torch.cumsum(keep, 1) - keep.to(torch.int64)  # kept ones earlier in the round
                 counted = (before < (goal[active] - n_traced[active])[:, None]) & (j[None] < (limit[active] - done[active])[:, None])
             keep &= counted
-            kidx = torch.nonzero(keep.reshape(-1)).squeeze(1)
-            L = rec.Le[kidx].to(torch.float64)
-            if scene is not None and kidx.numel():
-                o, d = origins[ra[kidx // K]], rec.wi[kidx].to(torch.float32)
-                if scene.emissive:
-                    hit, Lhit = scene.hit_radiance(o, d)
-                    L = torch.where(hit[:, None] > 0, Lhit.to(torch.float64), L)
-                else:
-                    L = L * (1 - scene.occluded(o, d)).to(torch.float64)[:, None]
-            unweighted = L * rec.weight[kidx, None]  # f / p
-            values = torch.zeros(len(rec.weight), 3, dtype=torch.float64)
-            values[kidx] = unweighted / a[kidx, None]
-            if rule is not None and kidx.numel():
-                rule.observe(slots[kidx], rec.wi[kidx], a[kidx], L, rec.Le[kidx], luminance(unweighted))
-            values = values.reshape(-1, K, 3)
-            moments.add(ra, values, counted)
+            weight = torch.where(keep.reshape(-1), rec.weight / a, 0.0)  # (A*K,) roulette-weighted
+            idx, counts = traced_rays(weight, A)
+            Le_predicted = rec.Le[idx]
+            L, w = shade(scene, idx, traced_origins(origins[ra], counts), traced_directions(rec.wi, idx), rec.Le, weight)
+            if rule is not None and idx.numel():
+                returned = L[idx] * (w[idx] > 0)[:, None]  # radiance the traced rays brought back
+                rule.observe(slots[idx], rec.wi[idx], a[idx], returned, Le_predicted, luminance(returned.to(torch.float64)) * rec.weight[idx])
             if rule is not None:
                 rule.count(active, counted.sum(1))
+            moments.add(ra, L.view(A, K, 3), w.view(A, K), counted)
             done[active] += counted.sum(1)
-            n_traced[active] += keep.sum(1)
+            n_traced[active] += counts
             if budget == "candidates":
                 still = done[active] < goal[active]
             else:

@@ -119,3 +119,12 @@ class AffinityMap:
         w = w.to(torch.float64).repeat(len(self.heights))
         self.sum_rw.index_add_(0, pix, r.to(torch.float64).repeat(len(self.heights)) * w)
         self.sum_w.index_add_(0, pix, w)
+
+
+def cleared_map(previous: AffinityMap | None, n_slots: int, height: int, levels: int, tol: float, prior: float) -> AffinityMap:
+    """An empty map for ``n_slots`` points: ``previous`` cleared by an epoch bump when it is big
+    enough (no allocation, no memset), else a new one."""
+    if previous is not None and previous.n_slots >= n_slots:
+        previous.clear()
+        return previous
+    return AffinityMap(n_slots, height, levels, tol, prior)

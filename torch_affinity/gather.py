@@ -96,7 +96,7 @@ class _Moments:
         self.sum_sq = torch.zeros(n_points, 3, dtype=torch.float64)
         self.count = torch.zeros(n_points, dtype=torch.int64)
 
-    def add(self, rows: torch.Tensor, values: torch.Tensor, scale: torch.Tensor | None = None) -> None:
+    def add(self, rows: torch.Tensor, values: torch.Tensor, scale: torch.Tensor | None = None, counted: torch.Tensor | None = None) -> None:
         """Add the candidate values ``values * scale`` of points ``rows`` (first call sets the shift).
 
         Args:
@@ -104,6 +104,8 @@ class _Moments:
             values: (R, K, 3) candidate values, or (R, K, S, 3) values of S rays per candidate
                 (summed per candidate); float32 or float64.
             scale: optional (R, K) or (R, K, S) float64 factors of ``values``.
+            counted: optional (R, K) bool: only these candidates count (the first of every
+                point's first call must).
         """
         if values.ndim == 3:
             values = values[:, :, None]
@@ -113,18 +115,22 @@ class _Moments:
         first_value = (values[:, 0].to(torch.float64) * scale[:, 0, :, None]).sum(1)
         first = self.count[rows] == 0
         self.shift[rows] = torch.where(first[:, None], first_value, self.shift[rows])
-        s1, s2 = _shifted_sums(R * K * S, values, scale, self.shift[rows])
+        if counted is None or bool(counted.all()):
+            s1, s2 = _shifted_sums(R * K * S, values, scale, self.shift[rows])
+            self.count[rows] += K
+        else:
+            d = ((values.to(torch.float64) * scale[..., None]).sum(2) - self.shift[rows][:, None]) * counted[..., None]
+            s1, s2 = d.sum(1), (d * d).sum(1)
+            self.count[rows] += counted.sum(1)
         self.sum[rows] += s1
         self.sum_sq[rows] += s2
-        self.count[rows] += K
 
-    def mean_and_variance(self, divisor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Estimate ``sum / divisor`` (default: the count) and the variance of that mean."""
+    def mean_and_variance(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-point estimates (P, 3) and the estimated variance of each (``inf`` below 2 candidates)."""
         m = self.count.to(torch.float64)[:, None]
-        div = m if divisor is None else divisor.to(torch.float64)[:, None]
-        mean = torch.where(div > 0, (self.shift * m + self.sum) / div.clamp_min(1), torch.zeros_like(self.sum))
+        mean = torch.where(m > 0, self.shift + self.sum / m.clamp_min(1), torch.zeros_like(self.sum))
         centred = (self.sum_sq - self.sum * self.sum / m.clamp_min(1)).clamp_min(0.0)
-        var = torch.where(m > 1, centred / (m - 1).clamp_min(1) / div.clamp_min(1), torch.full_like(self.sum, float("inf")))
+        var = torch.where(m > 1, centred / (m - 1).clamp_min(1) / m.clamp_min(1), torch.full_like(self.sum, float("inf")))
         return mean, var
 
 

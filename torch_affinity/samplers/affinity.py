@@ -35,8 +35,10 @@ from typing import Callable
 
 import torch
 
-from ..affinity_map import MIN_AFFINITY, AffinityMap
+from ..affinity_map import MIN_AFFINITY, AffinityMap, cleared_map
 from ..envmap import luminance
+from ..kernels import kernel
+from ..warp import TWO_PI
 
 Rating = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -56,10 +58,11 @@ class PaperRule:
 
     def __init__(self, height: int, levels: int, tol: float, prior: float, rating: Rating) -> None:
         self.height, self.levels, self.tol, self.prior, self.rating = height, levels, tol, prior, rating
+        self.map: AffinityMap | None = None
 
     def start(self, n_slots: int) -> None:
-        """Allocate maps for a tile of ``n_slots`` points (all empty)."""
-        self.map = AffinityMap(n_slots, self.height, self.levels, self.tol, self.prior)
+        """Empty maps for a tile of ``n_slots`` points (reused across tiles: an epoch bump)."""
+        self.map = cleared_map(self.map, n_slots, self.height, self.levels, self.tol, self.prior)
 
     def accept(self, slots: torch.Tensor, wi: torch.Tensor) -> torch.Tensor:
         """Acceptance (N,) float64 of candidates ``wi`` (N, 3) of points ``slots`` (N,)."""
@@ -76,6 +79,46 @@ class PaperRule:
         """The paper's rule keeps no per-point statistics."""
 
 
+@kernel
+def _efficient_acceptance(
+    wi: torch.Tensor,
+    slot: torch.Tensor,
+    epoch: torch.Tensor,
+    current: torch.Tensor,
+    sum_u2: torch.Tensor,
+    traced: torch.Tensor,
+    prior_m2: torch.Tensor,
+    scale: torch.Tensor,
+    floor: float,
+    prior: float,
+    height: int,
+) -> torch.Tensor:
+    """``a = clamp(scale sqrt((sum u^2 + prior M2) / (t + prior)), floor, 1)`` per candidate.
+
+    Args:
+        wi: (N, 3) float64 directions; slot: (N,) int32 map of each candidate.
+        epoch, sum_u2, traced: (slots * 2 h^2,) one-level map channels; current: (slots,) int32.
+        prior_m2, scale: (slots,) float64 ``prior * M2`` and ``sqrt(cost / var)`` (0: no roulette).
+        floor, prior: the rule's parameters; height: map rows h.
+
+    Returns:
+        (N,) float64 acceptance (1 where ``scale`` is 0).
+    """
+    z = wi[:, 2].clamp(-1.0, 1.0)
+    theta = torch.acos(z)
+    phi = torch.atan2(wi[:, 1], wi[:, 0])
+    phi = torch.where(phi < 0, phi + TWO_PI, phi)
+    row = (theta * (height / math.pi)).to(torch.int32).clamp(0, height - 1)
+    col = (phi * (height / math.pi)).to(torch.int32).clamp(0, 2 * height - 1)
+    pix = slot.to(torch.int64) * (2 * height * height) + (row * (2 * height) + col).to(torch.int64)
+    filled = epoch[pix] == current[slot]
+    s2 = torch.where(filled, sum_u2[pix], 0.0)
+    t = torch.where(filled, traced[pix], 0.0)
+    k = scale[slot]
+    a = (k * torch.sqrt((s2 + prior_m2[slot]) / (t + prior))).clamp(floor, 1.0)
+    return torch.where(k > 0, a, 1.0)
+
+
 class EfficiencyRule:
     """Variance x cost optimal acceptance per cell, with a pseudo-ray prior (module docstring)."""
 
@@ -88,28 +131,27 @@ class EfficiencyRule:
             raise ValueError(f"prior must be > 0 for the efficient rule, got {prior}")
         self.height, self.floor, self.prior = height, float(floor), float(prior)
         self.cost = 1.0 + float(candidate_cost)  # of a traced candidate, in rays
+        self.map: AffinityMap | None = None
 
     def start(self, n_slots: int) -> None:
-        """Allocate one-level maps holding ``sum u^2`` and the traced count per cell, and the
-        per-point running sums of ``u / a``, ``u^2 / a`` and of candidates."""
-        self.map = AffinityMap(n_slots, self.height, 1, tol=0.0, prior=0.0)
+        """Empty one-level maps holding ``sum u^2`` and the traced count per cell (reused across
+        tiles), and zeroed per-point running sums of ``u / a``, ``u^2 / a`` and of candidates."""
+        self.map = cleared_map(self.map, n_slots, self.height, 1, 0.0, 0.0)
         self.e_sum = torch.zeros(n_slots, dtype=torch.float64)
         self.m2_sum = torch.zeros(n_slots, dtype=torch.float64)
         self.n = torch.zeros(n_slots, dtype=torch.float64)
 
     def accept(self, slots: torch.Tensor, wi: torch.Tensor) -> torch.Tensor:
         """Acceptance (N,) float64 of candidates ``wi`` (N, 3) of points ``slots`` (N,)."""
-        pix = self.map.pixels(slots, wi)[0]
-        filled = self.map.epoch[pix] == self.map.current[slots]
-        s2 = torch.where(filled, self.map.sum_rw[pix], torch.zeros(pix.shape, dtype=torch.float64))
-        t = torch.where(filled, self.map.sum_w[pix], torch.zeros_like(s2))
-        n = self.n[slots].clamp_min(1.0)
-        m2 = self.m2_sum[slots] / n  # the base's second moment per candidate
-        e = self.e_sum[slots] / n
-        var = m2 - e * e  # the base's variance per candidate
-        m2_cell = (s2 + self.prior * m2) / (t + self.prior)
-        a = (self.cost * m2_cell / var.clamp_min(1e-300)).sqrt().clamp_(self.floor, 1.0)
-        return torch.where(var > 0, a, torch.ones_like(a))
+        n = self.n.clamp_min(1.0)
+        m2 = self.m2_sum / n  # the base's second moment per candidate, per point
+        var = m2 - (self.e_sum / n) ** 2  # the base's variance per candidate
+        scale = torch.where(var > 0, (self.cost / var.clamp_min(1e-300)).sqrt(), torch.zeros_like(var))
+        m = self.map
+        return _efficient_acceptance(
+            wi.shape[0], wi, slots.to(torch.int32), m.epoch, m.current, m.sum_rw, m.sum_w,
+            self.prior * m2, scale, self.floor, self.prior, self.height,
+        )
 
     def observe(self, slots: torch.Tensor, wi: torch.Tensor, a: torch.Tensor, L: torch.Tensor, Le: torch.Tensor, u: torch.Tensor) -> None:
         """Feed back traced rays; ``u`` (N,) float64 is the unweighted luminance value ``f / p``."""
