@@ -128,7 +128,11 @@ def gather_adaptive(
             L, w = shade(scene, idx, traced_origins(origins[ra], counts), traced_directions(rec.wi, idx), rec.Le, weight)
             if rule is not None and idx.numel():
                 returned = L[idx] * (w[idx] > 0)[:, None]  # radiance the traced rays brought back
-                rule.observe(slots[idx], rec.wi[idx], a[idx], returned, Le_predicted, luminance(returned.to(torch.float64)) * rec.weight[idx])
+                base_weight = rec.weight[idx]
+                rule.observe(
+                    slots[idx], rec.wi[idx], a[idx], returned, Le_predicted,
+                    luminance(returned.to(torch.float64)) * base_weight, luminance(Le_predicted.to(torch.float64)) * base_weight,
+                )
             if rule is not None:
                 rule.count(active, counted.sum(1))
             moments.add(ra, L.view(A, K, 3), w.view(A, K), counted)

@@ -91,7 +91,7 @@ def _add_gather(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--levels", type=int, default=None, help="paper rule: pyramid levels (default 5)")
     p.add_argument("--resolution", type=int, default=None, help="rows of the finest map level (default 16 paper, 32 efficient)")
     p.add_argument("--round", type=int, default=16, help="candidates per point per round (default 16)")
-    p.add_argument("--prior", type=float, default=1.0, help="prior weight of cleared map pixels (default 1)")
+    p.add_argument("--prior", type=float, default=None, help="prior weight of cleared map pixels (default 1 paper, 4 efficient)")
     p.add_argument("--floor", type=float, default=0.1, help="efficient rule: lowest acceptance (default 0.1)")
     p.add_argument("--candidate-cost", type=float, default=0.25, help="efficient rule: candidate cost in traced rays (default 0.25)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random number (default 0)")

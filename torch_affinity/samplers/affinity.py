@@ -25,7 +25,10 @@ Two acceptance rules:
   returned darkness is rejected gradually (``a`` falls as ``sqrt(prior / (t_j + prior))``), a cell with
   average returns (what importance sampling aims for) is never rejected, and partly visible
   cells (penumbrae, a sun behind an edge) keep ``a`` near 1, and so does every cell of a point
-  whose base estimate already has a low relative variance. Acceptance never drops below ``floor``.
+  whose base estimate already has a low relative variance. A point that has seen only darkness
+  so far rejects its cells the same way (``a = sqrt((1 + c) prior / (t_j + prior))``): a sun behind
+  a wall is not traced 200 times before the first sky ray through a window comes back.
+  Acceptance never drops below ``floor``.
 """
 
 from __future__ import annotations
@@ -68,7 +71,7 @@ class PaperRule:
         """Acceptance (N,) float64 of candidates ``wi`` (N, 3) of points ``slots`` (N,)."""
         return self.map.affinity(slots, wi)
 
-    def observe(self, slots: torch.Tensor, wi: torch.Tensor, a: torch.Tensor, L: torch.Tensor, Le: torch.Tensor, u: torch.Tensor) -> None:
+    def observe(self, slots: torch.Tensor, wi: torch.Tensor, a: torch.Tensor, L: torch.Tensor, Le: torch.Tensor, u: torch.Tensor, u_pred: torch.Tensor) -> None:
         """Feed back traced rays: returned ``L`` and predicted ``Le`` (N, 3), acceptance ``a`` (N,)."""
         r = self.rating(L, Le)
         if bool((r < 0).any()) or not bool(torch.isfinite(r).all()):
@@ -86,18 +89,29 @@ def _efficient_acceptance(
     epoch: torch.Tensor,
     current: torch.Tensor,
     sum_u2: torch.Tensor,
-    traced: torch.Tensor,
+    sum_w: torch.Tensor,
     prior_m2: torch.Tensor,
     scale: torch.Tensor,
+    predicted_u2: torch.Tensor,
+    inv_predicted: torch.Tensor,
     floor: float,
     prior: float,
     height: int,
 ) -> torch.Tensor:
-    """``a = clamp(scale sqrt((sum u^2 + prior M2) / (t + prior)), floor, 1)`` per candidate.
+    """``a = clamp(max(scale sqrt(M2_j), P_j^2), floor, 1)`` per candidate.
+
+    ``M2_j = (sum u^2 / a + prior M2) / (sum 1 / a + prior)`` is the cell's second moment with the
+    prior, ``P_j`` its share of the second moment the base predicts for the point (of the rays'
+    unoccluded values): a cell expected to hold nearly all the light (a one-pixel sun) is never
+    rejected much, since when one cell holds all the variance V(a) C(a) falls monotonically up to
+    a = 1, whatever it has returned so far.
 
     Args:
         wi: (N, 3) float64 directions; slot: (N,) int32 map of each candidate.
-        epoch, sum_u2, traced: (slots * 2 h^2,) one-level map channels; current: (slots,) int32.
+        epoch, sum_u2, sum_w: (slots * 2 h^2,) one-level map channels (``sum u^2 / a``,
+            ``sum 1 / a`` of the traced rays per cell); current: (slots,) int32.
+        predicted_u2: (slots * 2 h^2,) ``sum u_pred^2 / a`` per cell, ``u_pred`` the value the ray
+            would have had unoccluded; inv_predicted: (slots,) ``1 / sum u_pred^2 / a`` per point.
         prior_m2, scale: (slots,) float64 ``prior * M2`` and ``sqrt(cost / var)`` (0: no roulette).
         floor, prior: the rule's parameters; height: map rows h.
 
@@ -113,9 +127,10 @@ def _efficient_acceptance(
     pix = slot.to(torch.int64) * (2 * height * height) + (row * (2 * height) + col).to(torch.int64)
     filled = epoch[pix] == current[slot]
     s2 = torch.where(filled, sum_u2[pix], 0.0)
-    t = torch.where(filled, traced[pix], 0.0)
+    t = torch.where(filled, sum_w[pix], 0.0)  # estimated candidates in the cell
     k = scale[slot]
-    a = (k * torch.sqrt((s2 + prior_m2[slot]) / (t + prior))).clamp(floor, 1.0)
+    share = torch.where(filled, predicted_u2[pix], 0.0) * inv_predicted[slot]  # of the predicted M2
+    a = torch.maximum(k * torch.sqrt((s2 + prior_m2[slot]) / (t + prior)), share * share).clamp(floor, 1.0)
     return torch.where(k > 0, a, 1.0)
 
 
@@ -131,12 +146,15 @@ class EfficiencyRule:
             raise ValueError(f"prior must be > 0 for the efficient rule, got {prior}")
         self.height, self.floor, self.prior = height, float(floor), float(prior)
         self.cost = 1.0 + float(candidate_cost)  # of a traced candidate, in rays
-        self.map: AffinityMap | None = None
+        self.map: AffinityMap | None = None  # per cell: sum u^2 / a, sum 1 / a
+        self.predicted: AffinityMap | None = None  # per cell: sum u_pred^2 / a
 
     def start(self, n_slots: int) -> None:
         """Empty one-level maps holding ``sum u^2`` and the traced count per cell (reused across
         tiles), and zeroed per-point running sums of ``u / a``, ``u^2 / a`` and of candidates."""
         self.map = cleared_map(self.map, n_slots, self.height, 1, 0.0, 0.0)
+        self.predicted = cleared_map(self.predicted, n_slots, self.height, 1, 0.0, 0.0)
+        self.m2_predicted = torch.zeros(n_slots, dtype=torch.float64)
         self.e_sum = torch.zeros(n_slots, dtype=torch.float64)
         self.m2_sum = torch.zeros(n_slots, dtype=torch.float64)
         self.n = torch.zeros(n_slots, dtype=torch.float64)
@@ -146,18 +164,28 @@ class EfficiencyRule:
         n = self.n.clamp_min(1.0)
         m2 = self.m2_sum / n  # the base's second moment per candidate, per point
         var = m2 - (self.e_sum / n) ** 2  # the base's variance per candidate
+        # A point that has seen only darkness: every cell's sum is 0 and any m2 = var > 0 gives
+        # a = sqrt(cost prior / (t_j + prior)): cells rejected as they keep returning nothing.
+        dark = (m2 <= 0) & (self.n > 0)
+        m2 = torch.where(dark, 1.0, m2)
+        var = torch.where(dark, 1.0, var)
         scale = torch.where(var > 0, (self.cost / var.clamp_min(1e-300)).sqrt(), torch.zeros_like(var))
         m = self.map
         return _efficient_acceptance(
             wi.shape[0], wi, slots.to(torch.int32), m.epoch, m.current, m.sum_rw, m.sum_w,
-            self.prior * m2, scale, self.floor, self.prior, self.height,
+            self.prior * m2, scale, self.predicted.sum_rw, 1.0 / self.m2_predicted.clamp_min(1e-300),
+            self.floor, self.prior, self.height,
         )
 
-    def observe(self, slots: torch.Tensor, wi: torch.Tensor, a: torch.Tensor, L: torch.Tensor, Le: torch.Tensor, u: torch.Tensor) -> None:
-        """Feed back traced rays; ``u`` (N,) float64 is the unweighted luminance value ``f / p``."""
-        self.map.update(slots, wi, u * u, torch.ones_like(u))
+    def observe(self, slots: torch.Tensor, wi: torch.Tensor, a: torch.Tensor, L: torch.Tensor, Le: torch.Tensor, u: torch.Tensor, u_pred: torch.Tensor) -> None:
+        """Feed back traced rays: ``u``, ``u_pred`` (N,) float64 are the unweighted luminance
+        values ``f / p`` returned and predicted (unoccluded)."""
+        pix = self.map.pixels(slots, wi)
+        self.map.update(slots, wi, u * u, 1.0 / a, pix)  # per cell: sum u^2 / a and sum 1 / a
+        self.predicted.update(slots, wi, u_pred * u_pred, 1.0 / a, pix)
         self.e_sum.index_add_(0, slots, u / a)
         self.m2_sum.index_add_(0, slots, u * u / a)
+        self.m2_predicted.index_add_(0, slots, u_pred * u_pred / a)
 
     def count(self, slots: torch.Tensor, candidates: torch.Tensor) -> None:
         """Add the round's counted candidates (A,) of points ``slots`` (A,)."""
@@ -176,8 +204,9 @@ class AffinitySampler:
         resolution: rows of the finest map level (columns are twice as many).
         levels: pyramid levels (``"paper"`` rule only).
         tol: the paper's tolerance (``"paper"`` only); 0 disables rejection.
-        prior: ``"paper"``: weight of the cleared pixels' average of 1; ``"efficient"``:
-            pseudo-rays of the point's average second moment in every cell.
+        prior: ``"paper"``: weight of the cleared pixels' average of 1 (default 1);
+            ``"efficient"``: pseudo-rays of the point's average second moment in every cell
+            (default 4).
         round_size: candidates per point per round; the map is updated between rounds.
         rating: rating of a traced ray ``(L, Le) -> r`` (``"paper"`` only); default
             :func:`luminance_ratio`.
@@ -195,7 +224,7 @@ class AffinitySampler:
         resolution: int | None = None,
         levels: int | None = None,
         tol: float = 1.0,
-        prior: float = 1.0,
+        prior: float | None = None,
         round_size: int = 16,
         rating: Rating | None = None,
         floor: float = 0.1,
@@ -210,11 +239,11 @@ class AffinitySampler:
         self.base, self.rule_name, self.round_size = base, rule, int(round_size)
         self.dims, self.rays_per_candidate = base.dims, 1
         if rule == "paper":
-            self.rule = PaperRule(resolution or 16, levels or 5, tol, prior, rating or luminance_ratio)
+            self.rule = PaperRule(resolution or 16, levels or 5, tol, 1.0 if prior is None else prior, rating or luminance_ratio)
         elif rule == "efficient":
             if levels not in (None, 1):
                 raise ValueError("the efficient rule uses one map level")
-            self.rule = EfficiencyRule(resolution or 32, floor, candidate_cost, prior)
+            self.rule = EfficiencyRule(resolution or 32, floor, candidate_cost, 4.0 if prior is None else prior)
         else:
             raise ValueError(f"unknown acceptance rule {rule!r}: expected 'efficient' or 'paper'")
 
