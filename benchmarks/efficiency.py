@@ -36,6 +36,25 @@ def samplers(env: ta.EnvironmentMap, candidate_cost: float) -> dict:
 BASE_OF = {"affinity(env)": "env", "affinity(mis)": "mis", "paper(env)": "env"}
 
 
+def ray_cost(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, base, rays: int = 256) -> float:
+    """Seconds per traced ray of raw pooled Embree OCCLUDED queries on the base sampler's rays."""
+    if scene is None:
+        return 0.0
+    P = len(pos)
+    u = ta.RandomSequence(base.dims, 5).sample(torch.arange(P), torch.zeros(P, dtype=torch.int64), rays).reshape(-1, base.dims)
+    n = nrm.to(torch.float64).repeat_interleave(rays, 0)
+    rec = base.sample(u, n)
+    keep = rec.weight > 0
+    o = ta.offset_origins(pos, nrm).repeat_interleave(rays, 0)[keep].contiguous()
+    d = rec.wi[keep].to(torch.float32).contiguous()
+    best = float("inf")
+    for _ in range(3):
+        t = time.perf_counter()
+        scene.occluded(o, d)
+        best = min(best, time.perf_counter() - t)
+    return best / max(int(keep.sum()), 1)
+
+
 def rel_mse(est: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     """(P,) per-point relative squared error of luminance, regularised for dark points."""
     e, r = ta.envmap.luminance(est), ta.envmap.luminance(ref)
@@ -59,16 +78,18 @@ def run(args: argparse.Namespace) -> dict:
         pos, nrm = built.positions, built.normals
         ref_sampler = ta.MixtureSampler(ta.EnvironmentSampler(built.env), ta.CosineSampler(built.env), 0.5)
         ref = ta.gather_irradiance(scene, pos, nrm, ref_sampler, args.reference, seed=10_000, sequence="random").irradiance
-        # Cost of a candidate vs a traced ray for the affinity sampler: without and with tracing.
+        # Cost of a candidate of the affinity sampler relative to one traced ray: the ray cost is
+        # raw pooled Embree on the base's rays (best of 3); the candidate cost is the rest of a gather.
         aff = ta.AffinitySampler(ta.EnvironmentSampler(built.env), candidate_cost=args.candidate_cost)
-        dry = ta.gather_irradiance(None, pos, nrm, aff, 256, seed=1)
-        wet = ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1)
-        c_cand = dry.seconds / float(dry.candidates.sum())
-        c_ray = max(wet.seconds - dry.seconds, 1e-12) / float(wet.traced.sum())
-        table = {"candidate_cost_over_ray": c_cand / c_ray, "runs": {}}
+        c_ray = ray_cost(scene, pos, nrm, ta.EnvironmentSampler(built.env))
+        ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1)  # warm-up (compilation)
+        wet = min((ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1) for _ in range(3)), key=lambda r: r.seconds)
+        c_cand = max(wet.seconds - float(wet.traced.sum()) * c_ray, 0.0) / float(wet.candidates.sum())
+        table = {"candidate_cost_over_ray": c_cand / c_ray if c_ray > 0 else float("inf"), "ns_per_candidate": c_cand * 1e9, "ns_per_ray": c_ray * 1e9, "runs": {}}
         for budget in args.budgets:
             row: dict = {}
             for label, sampler in samplers(built.env, args.candidate_cost).items():
+                ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=99)  # warm-up (compilation)
                 errs, secs, traced, cands = [], 0.0, 0, 0
                 for seed in range(args.seeds):
                     r = ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=seed)
@@ -100,7 +121,10 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def print_scene(name: str, table: dict) -> None:
-    print(f"\n== {name}  (candidate cost / ray cost of the affinity sampler: {table['candidate_cost_over_ray']:.2f})")
+    print(
+        f"\n== {name}  (affinity sampler: {table['ns_per_candidate']:.0f} ns a candidate besides tracing, "
+        f"{table['ns_per_ray']:.0f} ns a traced ray: ratio {table['candidate_cost_over_ray']:.2f})"
+    )
     print(f"{'budget':>6} {'sampler':<14} {'relMSE':>9} {'time s':>7} {'traced':>7} {'cand':>6}  {'eff/base @time [95% CI]':<26} {'@traced [95% CI]':<24}")
     for budget, row in table["runs"].items():
         for label, v in row.items():
