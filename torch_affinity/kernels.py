@@ -19,11 +19,14 @@ import warnings
 from typing import Callable
 
 import torch
+import torch._dynamo
 import torch.fx.experimental._config
 
 COMPILE_VARIABLE = "TORCH_AFFINITY_COMPILE"
 MIN_COMPILED_SIZE = 1 << 15
 """Rows below which a kernel runs eagerly."""
+RECOMPILE_LIMIT = 256
+"""Compiled specialisations allowed per kernel."""
 
 
 _INDUCTOR_OPTIONS = {
@@ -67,7 +70,9 @@ class Kernel:
             try:
                 # No "duck" sizing: equal sizes at the first call (e.g. 1024 points x 1024
                 # candidates) would otherwise be assumed equal forever and force a recompile.
-                with torch.fx.experimental._config.patch(use_duck_shape=False):
+                # A specialisation per distinct int argument (search steps, map sizes): many maps in
+                # one process must not exhaust dynamo's default limit of 8 and fall back to eager.
+                with torch.fx.experimental._config.patch(use_duck_shape=False), torch._dynamo.config.patch(recompile_limit=RECOMPILE_LIMIT):
                     return self.compiled()(*args)
             except Exception as err:  # no compiler, unsupported backend, ...: stay eager
                 self.failed = True
