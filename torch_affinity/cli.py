@@ -160,11 +160,68 @@ def _run_example(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_render(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("render", help="render an image of a scene file", description="Render SCENE.toml to one multi-channel OpenEXR image (and an sRGB PNG preview).")
+    p.add_argument("scene", help="scene description file (.toml)")
+    p.add_argument("--out", required=True, help="output multi-channel .exr (written atomically)")
+    p.add_argument("--png", help="8-bit sRGB preview .png of the rgb channels (written atomically)")
+    p.add_argument("--exposure", type=float, default=0.0, help="exposure of the preview in stops (default 0)")
+    p.add_argument("--rays", type=int, default=None, help="candidates per pixel (overrides [sampler] rays)")
+    p.add_argument("--seed", type=int, default=None, help="seed of every random number (overrides [sampler] seed)")
+    p.add_argument("--sampler", choices=(*BASE_SAMPLERS, "mis-power", "affinity"), default=None, help="direction sampler (overrides [sampler] name)")
+    p.add_argument("--base", choices=BASE_SAMPLERS, default=None, help="base sampler of 'affinity' (overrides [sampler] base)")
+
+
+def _run_render(args: argparse.Namespace) -> int:
+    import dataclasses
+    import math
+
+    from .png import encode_png, to_srgb8, write_bytes_atomic
+    from .render import render, write_image_exr
+    from .scenefile import load_scene_file
+
+    if args.rays is not None and args.rays < 1:
+        raise ValueError(f"--rays must be at least 1, got {args.rays}")
+    if not math.isfinite(args.exposure):
+        raise ValueError(f"--exposure must be finite, got {args.exposure}")
+    outputs = [args.out] + ([args.png] if args.png else [])
+    for path in outputs:
+        if not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+            raise FileNotFoundError(f"output directory does not exist: {os.path.dirname(os.path.abspath(path))}")
+    if args.png and os.path.abspath(args.png) == os.path.abspath(args.out):
+        raise ValueError(f"--png and --out name the same file: {args.out}")
+    description = load_scene_file(args.scene)
+    overrides = {"rays": args.rays, "seed": args.seed, "name": args.sampler, "base": args.base}
+    settings = dataclasses.replace(description.sampler, **{k: v for k, v in overrides.items() if v is not None})
+    image = render(
+        description.scene, description.env, description.camera, settings.build(description.env), settings.rays,
+        description.albedo, seed=settings.seed, budget=settings.budget,
+    )
+    preview = encode_png(to_srgb8(image.rgb, args.exposure)) if args.png else None  # before anything is written
+    try:
+        write_image_exr(args.out, image, description.settings(settings))
+    except RuntimeError as err:  # the OpenEXR bindings' write errors
+        raise OSError(f"cannot write {args.out}: {err}") from None
+    if preview is not None:
+        try:
+            write_bytes_atomic(args.png, preview)
+        except BaseException:
+            os.remove(args.out)  # no half-finished run: the image goes with its preview
+            raise
+    pixels = int(image.mask.sum())
+    print(
+        f"{image.width}x{image.height} image, {pixels} pixels on meshes, {int(image.traced.sum())} rays traced of "
+        f"{int(image.candidates.sum())} candidates in {image.seconds:.3f} s -> {args.out}" + (f", {args.png}" if args.png else "")
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m torch_affinity", description="Unbiased batched irradiance estimation with adaptive importance sampling.")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_gather(sub)
     _add_example(sub)
+    _add_render(sub)
     return parser
 
 
@@ -172,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (0 ok, 1 bad input, 2 bad usage)."""
     args = build_parser().parse_args(argv)
     try:
-        return {"gather": _run_gather, "example": _run_example}[args.command](args)
+        return {"gather": _run_gather, "example": _run_example, "render": _run_render}[args.command](args)
     except (ValueError, FileNotFoundError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
