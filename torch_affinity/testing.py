@@ -20,6 +20,11 @@ Three families of helpers:
 * :func:`variance_ratio` / :func:`assert_variance_less`: a one-sided
   (approximate) F-test that one estimator has a lower variance than another.
 
+``docs/testing.md`` explains the statistics behind each helper, how to choose
+sample counts for a given power, and the usual pitfalls (i.i.d. numbers for
+chi-square, float64 references from the stored float32 data, heavy tails);
+``examples/test_my_sampler.py`` is a complete pytest file to copy.
+
 Example:
     >>> import math, torch
     >>> from torch_affinity.testing import chi2_sphere_test, assert_chi2
@@ -622,7 +627,10 @@ def assert_unbiased(
         estimates: ``(R,)`` or ``(R, C)`` tensor (any floating dtype; the
             statistics are float64), ``R >= 2``.
         reference: Float, or tensor broadcastable to ``(C,)``.
-        z_max: Failure threshold on ``|z|``.
+        z_max: Failure threshold on ``|z|``. The two-sided false-alarm
+            probability per column is ``2 (1 - Phi(z_max))``: 6.3e-5 at 4,
+            2.7e-3 at 3; for ``M`` columns/tests at overall level ``alpha``
+            use ``Phi^-1(1 - alpha / (2 M))``.
         what: Label prefixed to the failure message.
         exact_rtol: Relative tolerance defining a zero standard error and
             the allowed relative error in that case (loosen it, e.g. to 1e-6,
@@ -750,7 +758,7 @@ def variance_ratio(
     sqrt(2 / (n_a - 1) + 2 / (n_b - 1))`` and ``p = Phi(z)``. It is accurate
     for roughly normal samples and ``n`` of a few hundred or more. For
     heavy-tailed samples (typical of Monte Carlo integrands) the variance of
-    ``log s^2`` is larger (it grows with the kurtosis) and the test becomes
+    ``log s^2`` is larger (about ``(kurtosis - 1) / n``) and the test becomes
     anti-conservative: batch the samples into means of many samples first
     (the batch means are close to normal) and compare the variances of the
     batch means.
