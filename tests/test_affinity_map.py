@@ -413,3 +413,19 @@ def test_bad_parameters_are_rejected(kwargs) -> None:
     args.update(kwargs)
     with pytest.raises(ValueError):
         AffinityMap(**args)
+
+
+def test_extra_channels_accumulate_and_clear_with_the_map() -> None:
+    """Extra channels follow the same pixels, sums and epoch clearing as ``sum(w)``."""
+    g = torch.Generator().manual_seed(17)
+    m = AffinityMap(3, height=4, levels=2, tol=1.0, prior=0.0, extra_channels=2)
+    wi = torch.nn.functional.normalize(torch.randn(50, 3, generator=g, dtype=torch.float64), dim=1)
+    slots = torch.randint(0, 3, (50,), generator=g)
+    w = 1.0 + torch.rand(50, generator=g, dtype=torch.float64)
+    extra = torch.stack((2.0 * w, -w))
+    m.update(slots, wi, torch.zeros(50, dtype=torch.float64), w, extra=extra)
+    torch.testing.assert_close(m.extra[0], 2.0 * m.sum_w, rtol=1e-12, atol=0)
+    torch.testing.assert_close(m.extra[1], -m.sum_w, rtol=1e-12, atol=0)
+    m.clear(torch.tensor([1]))
+    m.update(slots, wi, torch.zeros(50, dtype=torch.float64), w, extra=extra)  # slot 1 restarts from zero
+    torch.testing.assert_close(m.extra[0], 2.0 * m.sum_w, rtol=1e-12, atol=0)

@@ -38,12 +38,14 @@ class AffinityMap:
         tol: the paper's tolerance; a pixel of a level of height h never rejects below
             ``a_min = min(1, 1 / (tol h^2))`` (tol 0: no rejection at all).
         prior: weight of the average of 1 that every cleared pixel starts with.
+        extra_channels: further float64 sums per pixel (``extra``, (C, pixels)), cleared and
+            updated with the two others (an acceptance rule's own statistics).
 
     Raises:
         ValueError: negative or non-finite ``tol``/``prior``, or bad sizes.
     """
 
-    def __init__(self, n_slots: int, height: int = 16, levels: int = 5, tol: float = 1.0, prior: float = 1.0) -> None:
+    def __init__(self, n_slots: int, height: int = 16, levels: int = 5, tol: float = 1.0, prior: float = 1.0, extra_channels: int = 0) -> None:
         if not (math.isfinite(tol) and tol >= 0):
             raise ValueError(f"tol must be finite and >= 0, got {tol}")
         if not (math.isfinite(prior) and prior >= 0):
@@ -58,6 +60,7 @@ class AffinityMap:
         size = self.n_slots * self.pixels_per_slot
         self.sum_rw = torch.zeros(size, dtype=torch.float64)
         self.sum_w = torch.zeros(size, dtype=torch.float64)
+        self.extra = torch.zeros(extra_channels, size, dtype=torch.float64)
         self.epoch = torch.zeros(size, dtype=torch.int32)
         self.current = torch.ones(self.n_slots, dtype=torch.int32)  # every pixel starts empty
 
@@ -99,12 +102,17 @@ class AffinityMap:
             found |= here
         return a.clamp_(min=MIN_AFFINITY)
 
-    def update(self, slots: torch.Tensor, wi: torch.Tensor, r: torch.Tensor, w: torch.Tensor, pixels: torch.Tensor | None = None) -> None:
+    def update(
+        self, slots: torch.Tensor, wi: torch.Tensor, r: torch.Tensor, w: torch.Tensor,
+        pixels: torch.Tensor | None = None, extra: torch.Tensor | None = None,
+    ) -> None:
         """Add ``r w`` and ``w`` to the pixel of ``wi`` at every level (one ``index_add_`` each channel).
 
         Args:
             slots: (N,) maps; wi: (N, 3) directions of traced rays; r: (N,) non-negative
                 ratings (may exceed 1); w: (N,) weights, ``1 / a`` of each ray's acceptance.
+            pixels: (levels, N) indices from :meth:`pixels`, if already known.
+            extra: (extra_channels, N) float64 values added to the extra channels.
         """
         if wi.shape[0] == 0:
             return
@@ -115,16 +123,20 @@ class AffinityMap:
             p = pix[stale]
             self.sum_rw[p] = 0.0
             self.sum_w[p] = 0.0
+            self.extra[:, p] = 0.0
             self.epoch[p] = current[stale]
         w = w.to(torch.float64).repeat(len(self.heights))
         self.sum_rw.index_add_(0, pix, r.to(torch.float64).repeat(len(self.heights)) * w)
         self.sum_w.index_add_(0, pix, w)
+        if extra is not None:
+            for channel, values in zip(self.extra, extra.to(torch.float64)):
+                channel.index_add_(0, pix, values.repeat(len(self.heights)))
 
 
-def cleared_map(previous: AffinityMap | None, n_slots: int, height: int, levels: int, tol: float, prior: float) -> AffinityMap:
+def cleared_map(previous: AffinityMap | None, n_slots: int, height: int, levels: int, tol: float, prior: float, extra_channels: int = 0) -> AffinityMap:
     """An empty map for ``n_slots`` points: ``previous`` cleared by an epoch bump when it is big
     enough (no allocation, no memset), else a new one."""
     if previous is not None and previous.n_slots >= n_slots:
         previous.clear()
         return previous
-    return AffinityMap(n_slots, height, levels, tol, prior)
+    return AffinityMap(n_slots, height, levels, tol, prior, extra_channels)

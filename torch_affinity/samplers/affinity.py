@@ -146,14 +146,12 @@ class EfficiencyRule:
             raise ValueError(f"prior must be > 0 for the efficient rule, got {prior}")
         self.height, self.floor, self.prior = height, float(floor), float(prior)
         self.cost = 1.0 + float(candidate_cost)  # of a traced candidate, in rays
-        self.map: AffinityMap | None = None  # per cell: sum u^2 / a, sum 1 / a
-        self.predicted: AffinityMap | None = None  # per cell: sum u_pred^2 / a
+        self.map: AffinityMap | None = None  # per cell: sum u^2 / a, sum 1 / a, sum u_pred^2 / a
 
     def start(self, n_slots: int) -> None:
         """Empty one-level maps holding ``sum u^2`` and the traced count per cell (reused across
         tiles), and zeroed per-point running sums of ``u / a``, ``u^2 / a`` and of candidates."""
-        self.map = cleared_map(self.map, n_slots, self.height, 1, 0.0, 0.0)
-        self.predicted = cleared_map(self.predicted, n_slots, self.height, 1, 0.0, 0.0)
+        self.map = cleared_map(self.map, n_slots, self.height, 1, 0.0, 0.0, extra_channels=1)
         self.m2_predicted = torch.zeros(n_slots, dtype=torch.float64)
         self.e_sum = torch.zeros(n_slots, dtype=torch.float64)
         self.m2_sum = torch.zeros(n_slots, dtype=torch.float64)
@@ -173,16 +171,15 @@ class EfficiencyRule:
         m = self.map
         return _efficient_acceptance(
             wi.shape[0], wi, slots.to(torch.int32), m.epoch, m.current, m.sum_rw, m.sum_w,
-            self.prior * m2, scale, self.predicted.sum_rw, 1.0 / self.m2_predicted.clamp_min(1e-300),
+            self.prior * m2, scale, m.extra[0], 1.0 / self.m2_predicted.clamp_min(1e-300),
             self.floor, self.prior, self.height,
         )
 
     def observe(self, slots: torch.Tensor, wi: torch.Tensor, a: torch.Tensor, L: torch.Tensor, Le: torch.Tensor, u: torch.Tensor, u_pred: torch.Tensor) -> None:
         """Feed back traced rays: ``u``, ``u_pred`` (N,) float64 are the unweighted luminance
         values ``f / p`` returned and predicted (unoccluded)."""
-        pix = self.map.pixels(slots, wi)
-        self.map.update(slots, wi, u * u, 1.0 / a, pix)  # per cell: sum u^2 / a and sum 1 / a
-        self.predicted.update(slots, wi, u_pred * u_pred, 1.0 / a, pix)
+        w = 1.0 / a
+        self.map.update(slots, wi, u * u, w, extra=(u_pred * u_pred * w)[None])
         self.e_sum.index_add_(0, slots, u / a)
         self.m2_sum.index_add_(0, slots, u * u / a)
         self.m2_predicted.index_add_(0, slots, u_pred * u_pred / a)
