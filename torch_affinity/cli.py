@@ -1,4 +1,4 @@
-"""Command line: ``python -m torch_affinity {gather,example} ...`` (contract in DESIGN.md section 6)."""
+"""Command line: ``python -m torch_affinity {gather,example,render,...} ...`` (gather: DESIGN.md section 6)."""
 
 from __future__ import annotations
 
@@ -216,12 +216,37 @@ def _run_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_generate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("generate", help="render a training dataset of noisy inputs and targets",
+                       description="Render noisy low-budget images and high-budget targets of every view in JOBS (.toml or .json), resumably, with a manifest.json.")
+    p.add_argument("jobs", help="job file (.toml or .json): scene files and their views")
+    p.add_argument("--out", required=True, help="output directory (created; an interrupted run resumes in it)")
+    p.add_argument("--noisy", type=int, nargs="+", default=[16, 64], help="candidates per pixel of the noisy inputs (default 16 64)")
+    p.add_argument("--target", type=int, default=1024, help="candidates per pixel of the targets (default 1024)")
+    p.add_argument("--seed", type=int, default=0, help="base seed; each image's seed is derived from it (default 0)")
+    p.add_argument("--scheduler", default=None, help="Dask scheduler address tcp://host:port (default: render in this process)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _run_generate(args: argparse.Namespace) -> int:
+    from .dataset import generate_dataset, load_jobs
+
+    jobs = load_jobs(args.jobs)
+    manifest = generate_dataset(
+        jobs, args.out, noisy_rays=args.noisy, target_rays=args.target, seed=args.seed, scheduler=args.scheduler,
+        progress=not args.no_progress,
+    )
+    print(f"{len(manifest.items)} images ({manifest.rendered} rendered, {len(manifest.items) - manifest.rendered} already done) -> {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m torch_affinity", description="Unbiased batched irradiance estimation with adaptive importance sampling.")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_gather(sub)
     _add_example(sub)
     _add_render(sub)
+    _add_generate(sub)
     return parser
 
 
@@ -229,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (0 ok, 1 bad input, 2 bad usage)."""
     args = build_parser().parse_args(argv)
     try:
-        return {"gather": _run_gather, "example": _run_example, "render": _run_render}[args.command](args)
+        return {"gather": _run_gather, "example": _run_example, "render": _run_render, "generate": _run_generate}[args.command](args)
     except (ValueError, FileNotFoundError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
