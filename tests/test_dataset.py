@@ -232,8 +232,6 @@ def test_bad_arguments(assets: Path, tmp_path: Path, capsys) -> None:
         generate_dataset(jobs, tmp_path, noisy_rays=(0,), progress=False)
     with pytest.raises(ValueError, match="distinct"):
         generate_dataset(jobs, tmp_path, noisy_rays=(2, 2), progress=False)
-    with pytest.raises(ValueError, match="tile_rows"):
-        generate_dataset(jobs, tmp_path, tile_rows=4, progress=False)
     with pytest.raises(ValueError, match="no jobs"):
         generate_dataset([], tmp_path, progress=False)
     with pytest.raises(ValueError, match="not a manifest entry"):

@@ -484,7 +484,6 @@ def generate_dataset(
     target_rays: int = 1024,
     seed: int = 0,
     scheduler: Any = None,
-    tile_rows: int | None = None,
     progress: bool = True,
 ) -> Manifest:
     """Render noisy inputs and high-budget targets of every view, resumably; write ``manifest.json``.
@@ -497,7 +496,6 @@ def generate_dataset(
         seed: base seed; each item's seed is :func:`derive_seed` of it.
         scheduler: ``None`` (render in this process), a Dask scheduler address ``tcp://host:port``
             or a ``distributed.Client``; either way the files are identical.
-        tile_rows: not supported yet (must be ``None``): items are split by view only.
         progress: show a tqdm progress bar over items.
 
     Returns:
@@ -511,8 +509,6 @@ def generate_dataset(
     """
     from tqdm import tqdm
 
-    if tile_rows is not None:
-        raise ValueError("tile_rows is not supported yet: items are split by view (leave tile_rows=None)")
     jobs = list(jobs)
     items = build_items(jobs, list(noisy_rays), target_rays, seed)
     out = Path(out_dir).resolve()
