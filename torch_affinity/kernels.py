@@ -23,7 +23,7 @@ import torch._dynamo
 import torch.fx.experimental._config
 
 COMPILE_VARIABLE = "TORCH_AFFINITY_COMPILE"
-MIN_COMPILED_SIZE = 1 << 15
+MIN_COMPILED_SIZE = 1 << 12
 """Rows below which a kernel runs eagerly."""
 RECOMPILE_LIMIT = 256
 """Compiled specialisations allowed per kernel."""
