@@ -264,19 +264,3 @@ def shade(scene: Scene | None, idx: torch.Tensor, origins: torch.Tensor, directi
         occluded = np.flatnonzero(scene.occluded(origins, directions).numpy())
         weight[idx[occluded]] = 0.0
     return Le, weight
-
-
-def trace_values(scene: Scene | None, origins: torch.Tensor, wi: torch.Tensor, Le: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """Trace the rays of positive weight and return their values ``L V weight``.
-
-    Args:
-        scene: occluders or ``None``.
-        origins: (N, 3) float32 offset origins; wi: (N, 3) directions; Le: (N, 3) predicted
-            environment radiance; weight: (N,) float64 Monte Carlo weights.
-
-    Returns:
-        (N, 3) float64 values, 0 for untraced rays. A hit returns the occluder's radiance.
-    """
-    idx, _ = traced_rays(weight)
-    L, w = shade(scene, idx, origins[idx].to(torch.float32), traced_directions(wi, idx), Le.clone(), weight.clamp_min(0.0))
-    return L.to(torch.float64) * w[:, None]
