@@ -41,37 +41,11 @@ import math
 import kornia
 import torch
 
+from .metrics import as_nchw
+
 __all__ = ["gaussian_blur", "joint_bilateral"]
 
 _BORDERS = ("reflect", "replicate", "constant", "circular")
-
-
-def _to_nchw(x: torch.Tensor, name: str) -> tuple[torch.Tensor, bool]:
-    """Validate an image and return it as (B, 3, H, W) plus whether it was already batched.
-
-    Raises:
-        ValueError: not a floating tensor, not ``(H, W, 3)`` / ``(B, 3, H, W)``, empty, or with a
-            NaN/Inf value (naming the first one).
-    """
-    if not isinstance(x, torch.Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
-    if not x.is_floating_point():
-        raise ValueError(f"{name} must be a floating tensor, got {x.dtype}")
-    if x.ndim == 3 and x.shape[2] == 3:
-        out, batched = x.permute(2, 0, 1)[None], False
-    elif x.ndim == 4 and x.shape[1] == 3:
-        out, batched = x, True
-    else:
-        raise ValueError(f"{name} must have shape (H, W, 3) or (B, 3, H, W), got {tuple(x.shape)}")
-    if out.numel() == 0:
-        raise ValueError(f"{name} is empty: shape {tuple(x.shape)}")
-    bad = ~torch.isfinite(x)
-    if bool(bad.any()):
-        first = tuple(int(i) for i in torch.nonzero(bad)[0])
-        raise ValueError(
-            f"{name} has {int(bad.sum())} non-finite values (NaN/Inf); the first is {float(x[first])} at index {first}"
-        )
-    return out, batched
 
 
 def _from_nchw(x: torch.Tensor, batched: bool, dtype: torch.dtype) -> torch.Tensor:
@@ -134,7 +108,7 @@ def gaussian_blur(
         >>> bool(torch.allclose(out, torch.ones(16, 16, 3)))
         True
     """
-    x, batched = _to_nchw(noisy, "noisy")
+    x, batched = as_nchw(noisy, "noisy")
     sigma = _positive(sigma, "sigma")
     k = _kernel(kernel_size, sigma)
     x = x.to(_work_dtype(noisy.dtype))
@@ -218,12 +192,12 @@ def joint_bilateral(
         >>> bool(torch.allclose(out, noisy))
         True
     """
-    x, batched = _to_nchw(noisy, "noisy")
+    x, batched = as_nchw(noisy, "noisy")
     for name, buf in (("normal", normal), ("albedo", albedo)):
         if isinstance(buf, torch.Tensor) and buf.shape != noisy.shape:
             raise ValueError(f"{name} must have the shape of noisy {tuple(noisy.shape)}, got {tuple(buf.shape)}")
-    n, _ = _to_nchw(normal, "normal")
-    a, _ = _to_nchw(albedo, "albedo")
+    n, _ = as_nchw(normal, "normal")
+    a, _ = as_nchw(albedo, "albedo")
     if bool((a < 0).any()):
         first = tuple(int(i) for i in torch.nonzero(albedo < 0)[0])
         raise ValueError(f"albedo must be non-negative; {float(albedo[first])} at index {first}")

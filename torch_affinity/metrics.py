@@ -44,33 +44,37 @@ TONEMAPS = ("reinhard", "log", "clamp")
 _F64 = torch.float64
 
 
-def _as_batch(img: torch.Tensor, name: str) -> torch.Tensor:
-    """Validate one image or a batch and return it as a (B, 3, H, W) float64 tensor.
+def as_nchw(x: torch.Tensor, name: str) -> tuple[torch.Tensor, bool]:
+    """Validate one image or a batch; return it as (B, 3, H, W) (same dtype) and whether it was batched.
 
     Raises:
         ValueError: not a floating tensor, not ``(H, W, 3)`` / ``(B, 3, H, W)``, empty, or with a
             NaN/Inf value (naming the first one).
     """
-    if not isinstance(img, torch.Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor, got {type(img).__name__}")
-    if not img.is_floating_point():
-        raise ValueError(f"{name} must be a floating tensor, got {img.dtype}")
-    if img.ndim == 3 and img.shape[2] == 3:
-        batch = img.permute(2, 0, 1)[None]
-    elif img.ndim == 4 and img.shape[1] == 3:
-        batch = img
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise ValueError(f"{name} must be a floating tensor, got {x.dtype}")
+    if x.ndim == 3 and x.shape[2] == 3:
+        out, batched = x.permute(2, 0, 1)[None], False
+    elif x.ndim == 4 and x.shape[1] == 3:
+        out, batched = x, True
     else:
-        raise ValueError(f"{name} must have shape (H, W, 3) or (B, 3, H, W), got {tuple(img.shape)}")
-    if batch.numel() == 0:
-        raise ValueError(f"{name} is empty: shape {tuple(img.shape)}")
-    bad = ~torch.isfinite(img)
+        raise ValueError(f"{name} must have shape (H, W, 3) or (B, 3, H, W), got {tuple(x.shape)}")
+    if out.numel() == 0:
+        raise ValueError(f"{name} is empty: shape {tuple(x.shape)}")
+    bad = ~torch.isfinite(x)
     if bool(bad.any()):
         first = tuple(int(i) for i in torch.nonzero(bad)[0])
-        value = float(img[first])
         raise ValueError(
-            f"{name} has {int(bad.sum())} non-finite values (NaN/Inf); the first is {value} at index {first}"
+            f"{name} has {int(bad.sum())} non-finite values (NaN/Inf); the first is {float(x[first])} at index {first}"
         )
-    return batch.detach().to(_F64)
+    return out, batched
+
+
+def _as_batch(img: torch.Tensor, name: str) -> torch.Tensor:
+    """:func:`as_nchw` as float64 (B, 3, H, W)."""
+    return as_nchw(img, name)[0].detach().to(_F64)
 
 
 def _pair(img: torch.Tensor, ref: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, bool]:
