@@ -18,6 +18,7 @@ import time
 import torch
 
 import torch_affinity as ta
+from torch_affinity.metrics import relative_luminance_errors
 from torch_affinity.scenes import BUILTIN_SCENES
 
 
@@ -57,8 +58,7 @@ def ray_cost(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, base,
 
 def rel_mse(est: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     """(P,) per-point relative squared error of luminance, regularised for dark points."""
-    e, r = ta.envmap.luminance(est), ta.envmap.luminance(ref)
-    return (e - r) ** 2 / (r * r + 1e-2 * float((r * r).mean()))
+    return relative_luminance_errors(est, ref)
 
 
 def bootstrap_ratio(err_a: torch.Tensor, t_a: float, err_b: torch.Tensor, t_b: float, n: int = 2000, seed: int = 0) -> tuple[float, float]:

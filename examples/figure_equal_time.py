@@ -27,6 +27,7 @@ import torch  # noqa: E402
 import torch_affinity as ta  # noqa: E402
 from torch_affinity.camera import PinholeCamera  # noqa: E402
 from torch_affinity.envmap import luminance  # noqa: E402
+from torch_affinity.metrics import relative_luminance_errors  # noqa: E402
 from torch_affinity.png import to_srgb8  # noqa: E402
 from torch_affinity.render import render  # noqa: E402
 from torch_affinity.scenes import sphere_shadow  # noqa: E402
@@ -35,8 +36,7 @@ from torch_affinity.scenes import sphere_shadow  # noqa: E402
 def rel_mse(img, ref) -> float:
     """Mean relative squared luminance error over reflecting pixels (as benchmarks/efficiency.py)."""
     m = ref.mask & (ref.albedo.sum(-1) > 0)
-    e, r = luminance(img.rgb[m]), luminance(ref.rgb[m])
-    return float(((e - r) ** 2 / (r * r + 1e-2 * float((r * r).mean()))).mean())
+    return float(relative_luminance_errors(img.rgb[m], ref.rgb[m]).mean())
 
 
 def timed(scene, env, cam, sampler, rays: int, seed: int, repeat: int = 2):

@@ -371,3 +371,14 @@ def test_denoisers_reject_bad_input() -> None:
         gaussian_blur(clean, sigma=float("nan"))
     with pytest.raises(ValueError, match="unknown border_type"):
         gaussian_blur(clean, border_type="wrap")
+
+
+def test_relative_luminance_errors_known_values() -> None:
+    from torch_affinity.metrics import relative_luminance_errors
+
+    ref = torch.tensor([[1.0, 1.0, 1.0], [0.0, 0.0, 0.0]], dtype=torch.float64)  # luminance 1 and 0
+    est = torch.tensor([[1.5, 1.5, 1.5], [0.1, 0.1, 0.1]], dtype=torch.float64)
+    err = relative_luminance_errors(est, ref, dark=0.5)  # mean ref lum^2 = 0.5 -> regulariser 0.25
+    torch.testing.assert_close(err, torch.tensor([0.25 / 1.25, 0.01 / 0.25], dtype=torch.float64), rtol=1e-12, atol=0)
+    with pytest.raises(ValueError, match="3"):
+        relative_luminance_errors(est[:, :2], ref[:, :2])

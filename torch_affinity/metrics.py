@@ -36,7 +36,7 @@ import math
 import kornia
 import torch
 
-__all__ = ["TONEMAPS", "mse", "psnr", "relative_mse", "ssim", "tonemap"]
+__all__ = ["TONEMAPS", "mse", "psnr", "relative_mse", "relative_luminance_errors", "ssim", "tonemap"]
 
 TONEMAPS = ("reinhard", "log", "clamp")
 """Tone maps accepted by :func:`tonemap`, :func:`psnr` and :func:`ssim`."""
@@ -198,6 +198,31 @@ def relative_mse(img: torch.Tensor, ref: torch.Tensor, eps: float = 1e-2) -> tor
         raise ValueError(f"eps must be positive and finite, got {eps}")
     a, b, batched = _pair(img, ref)
     return _out(((a - b) ** 2 / (b * b + eps)).mean(dim=(1, 2, 3)), batched)
+
+
+def relative_luminance_errors(estimate: torch.Tensor, reference: torch.Tensor, dark: float = 1e-2) -> torch.Tensor:
+    """Per-point relative squared luminance errors, regularised for dark points.
+
+    ``(lum(est) - lum(ref))^2 / (lum(ref)^2 + dark * mean(lum(ref)^2))``: the benchmarks' relative
+    MSE (its mean) of irradiance estimates at shading points or pixels; the ``dark`` term keeps
+    points in full shadow (reference 0) from dividing by zero.
+
+    Args:
+        estimate, reference: (..., 3) float RGB of the same shape.
+        dark: regulariser, relative to the mean squared reference luminance.
+
+    Returns:
+        (...) float64 errors.
+
+    Raises:
+        ValueError: different shapes or a last dimension other than 3.
+    """
+    if estimate.shape != reference.shape or estimate.shape[-1:] != (3,):
+        raise ValueError(f"estimate and reference must both be (..., 3), got {tuple(estimate.shape)} and {tuple(reference.shape)}")
+    from .envmap import luminance
+
+    e, r = luminance(estimate.to(_F64)), luminance(reference.to(_F64))
+    return (e - r) ** 2 / (r * r + dark * float((r * r).mean()))
 
 
 def _peaks(t_ref: torch.Tensor, kind: str, peak: float | None) -> list[float]:
