@@ -1,0 +1,1 @@
+"""The native engine: the round loop as fused, compiled (Numba) passes over groups of points."""

@@ -1,0 +1,277 @@
+"""The native engine: fixed groups of points, each run through all of its rounds by one thread.
+
+Per group and round: one fused pass draws every active point's candidates and appends the kept
+rays (:func:`~torch_affinity.native.kernels.draw_round`), one Embree query traces them, one fused
+pass folds the answers into the moments and the acceptance rule's state
+(:func:`~torch_affinity.native.kernels.update_round`). A point's numbers, acceptance and sums
+depend on nothing but its own rays, so results are identical for any group size and thread
+count; the arithmetic repeats the torch reference's (``engine="torch"``), so both engines make
+the same decisions (see ``docs/design.md``, "Engines").
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..samplers.affinity import AffinitySampler, EfficiencyRule, PaperRule, luminance_ratio
+from ..samplers.cosine import CosineSampler
+from ..samplers.environment import EnvironmentSampler
+from ..samplers.mixture import MixtureSampler
+from ..scene import Scene
+from ..sequences import hash32
+from . import kernels as K
+
+DEFAULT_GROUP = 128
+"""Points per group: their maps stay in cache, and one Embree call per round covers them all."""
+
+ROULETTE_STREAM = 7
+"""As in the torch round loop: the roulette's :class:`~torch_affinity.sequences.RandomSequence`
+stream (hashed as stream 8)."""
+
+_MASK32 = 0xFFFFFFFF
+
+
+def _key(seed: int, stream: int, dim: int) -> int:
+    """The per-(seed, stream, dimension) key of ``sequences.hash_uniform``."""
+    return int(hash32(torch.tensor((seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D) & _MASK32)))
+
+
+@dataclass
+class _Base:
+    kind: int
+    fraction: float
+    env: EnvironmentSampler
+
+
+@dataclass
+class _Rule:
+    kind: int
+    round_size: int | None
+    params: np.ndarray  # (5,) prior, tol, floor, cost, height
+    heights: np.ndarray  # (levels,) int64
+    offsets: np.ndarray  # (levels,) int64
+    a_min: np.ndarray  # (levels,) float64
+
+
+def _base(sampler) -> _Base | None:
+    """The native description of a base sampler, or None when the native loop cannot run it."""
+    if type(sampler) is EnvironmentSampler:
+        return _Base(K.ENV, 1.0, sampler)
+    if type(sampler) is CosineSampler:
+        return _Base(K.COSINE, 0.0, EnvironmentSampler(sampler.env))
+    if type(sampler) is MixtureSampler and type(sampler.a) is EnvironmentSampler and type(sampler.b) is CosineSampler:
+        if sampler.b.env is not sampler.a.env:
+            return None
+        return _Base(K.MIXTURE, sampler.fraction, sampler.a)
+    return None
+
+
+def _rule(sampler) -> _Rule | None:
+    """The native description of the acceptance (a = 1 for a base sampler), or None."""
+    if not isinstance(sampler, AffinitySampler):
+        return _Rule(K.NO_RULE, None, np.zeros(5), np.ones(1, np.int64), np.zeros(1, np.int64), np.ones(1))
+    rule = sampler.rule
+    if type(rule) is PaperRule:
+        if rule.rating is not luminance_ratio:
+            return None
+        heights = [max(1, rule.height >> k) for k in range(rule.levels)]
+        sizes = [2 * h * h for h in heights]
+        a_min = [1.0 if rule.tol * h * h <= 1.0 else 1.0 / (rule.tol * h * h) for h in heights]
+        params = np.array([rule.prior, rule.tol, 0.0, 0.0, heights[0]], np.float64)
+        offsets = np.cumsum([0] + sizes[:-1])
+        return _Rule(K.PAPER, sampler.round_size, params, np.array(heights, np.int64), offsets.astype(np.int64), np.array(a_min))
+    if type(rule) is EfficiencyRule:
+        params = np.array([rule.prior, 0.0, rule.floor, rule.cost, rule.height], np.float64)
+        return _Rule(K.EFFICIENT, sampler.round_size, params, np.array([rule.height], np.int64), np.zeros(1, np.int64), np.ones(1))
+    return None
+
+
+def supports(sampler) -> bool:
+    """Whether the native loop runs ``sampler``: environment, cosine and their one-sample mixture
+    (environment first, one map), bare or under an :class:`AffinitySampler` with either rule and
+    the default rating. Other samplers run on the torch engine."""
+    base = sampler.base if isinstance(sampler, AffinitySampler) else sampler
+    return _base(base) is not None and _rule(sampler) is not None
+
+
+_announced = False
+
+
+def _announce_compilation() -> None:
+    """Say once on stderr when the kernels are not cached yet (the first run on a machine)."""
+    global _announced
+    if _announced:
+        return
+    _announced = True
+    for fn in (K.draw_round, K.update_round):
+        cache = getattr(fn, "_cache", None)
+        impl = getattr(cache, "_cache_file", None)
+        index = getattr(impl, "_index_path", None)
+        if index is None or not os.path.exists(index):
+            print("torch_affinity: compiling the native engine (first run on this machine, about 10 s; cached for later runs)", file=sys.stderr)
+            return
+
+
+class _Workspace:
+    """One thread's reusable group buffers: maps cleared by an epoch bump, ray buffers."""
+
+    def __init__(self, group: int, pixels: int, rays: int) -> None:
+        self.current = np.zeros(group, np.float64)
+        self.cells = np.zeros((group * pixels, 4), np.float64)
+        self.cells[:, 0] = -1.0
+        self.stats = np.zeros((group, 4), np.float64)
+        self.ray_slot = np.empty(rays, np.int64)
+        self.ray_o = np.empty((rays, 3), np.float32)
+        self.ray_d = np.empty((rays, 3), np.float32)
+        self.ray_wi = np.empty((rays, 3), np.float64)
+        self.ray_w = np.empty(rays, np.float64)
+        self.ray_bw = np.empty(rays, np.float64)
+        self.ray_a = np.empty(rays, np.float64)
+        self.ray_Le = np.empty((rays, 3), np.float32)
+        self.counted = np.zeros(group, np.int64)
+        self.first_ray = np.zeros(group, np.int64)
+
+
+@dataclass
+class NativeSums:
+    """Per-point sums of the native loop, in the layout of ``gather._Moments`` (numpy views)."""
+
+    count: np.ndarray  # (P,) int64 candidates
+    shift: np.ndarray  # (P, 3) float64
+    sum1: np.ndarray  # (P, 3) float64 sums of (value - shift)
+    sum2: np.ndarray  # (P, 3) float64 sums of (value - shift)^2
+    traced: np.ndarray  # (P,) int64
+
+
+def run(
+    scene: Scene | None,
+    normals: torch.Tensor,
+    origins: torch.Tensor,
+    sampler,
+    goal: torch.Tensor,
+    limit: torch.Tensor,
+    *,
+    traced_budget: bool,
+    seed: int,
+    sequence: str,
+    threads: int | None = None,
+    group_size: int = DEFAULT_GROUP,
+    progress=None,
+) -> NativeSums:
+    """Run the round loop natively over all points.
+
+    Args:
+        scene: occluders or None.
+        normals: (P, 3) float64 unit normals; origins: (P, 3) float32 offset ray origins.
+        sampler: a sampler for which :func:`supports` is true.
+        goal: (P,) int64 candidates per point, or traced rays with ``traced_budget``.
+        limit: (P,) int64 candidate cap (``traced_budget`` only).
+        traced_budget: stop at ``goal`` traced rays (the paper's ratio estimator).
+        seed, sequence: as in :func:`~torch_affinity.gather_irradiance`.
+        threads: worker threads (default: the CPU count); results do not depend on it.
+        group_size: points per group; results do not depend on it.
+        progress: optional callable receiving the number of points finished by each group.
+
+    Returns:
+        The per-point sums (:class:`NativeSums`).
+    """
+    base = _base(sampler.base if isinstance(sampler, AffinitySampler) else sampler)
+    rule = _rule(sampler)
+    if base is None or rule is None:
+        raise ValueError(f"the native engine cannot run {type(sampler).__name__}; use engine='torch'")
+    _announce_compilation()
+    P = int(normals.shape[0])
+    normals_np = np.ascontiguousarray(normals.numpy(), np.float64)
+    origins_np = np.ascontiguousarray(origins.numpy(), np.float32)
+    goal_np = np.ascontiguousarray(goal.numpy(), np.int64)
+    limit_np = np.ascontiguousarray(limit.numpy(), np.int64)
+    sums = NativeSums(np.zeros(P, np.int64), np.zeros((P, 3)), np.zeros((P, 3)), np.zeros((P, 3)), np.zeros(P, np.int64))
+    done = np.zeros(P, np.int64)
+    if P == 0:
+        return sums
+
+    env = base.env
+    tables = env._tables
+    marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf = (np.ascontiguousarray(t.numpy()) for t in tables[:6])
+    shape = np.array(tables[6], np.int64)
+    R = np.ascontiguousarray(env._to_world.numpy(), np.float64)
+    rgb = np.ascontiguousarray(env.env._flat_rgb.numpy(), np.float32)
+    seq_kind = {"halton": K.HALTON, "random": K.RANDOM}[sequence]
+    stream = 0 if seq_kind == K.HALTON else 1
+    keys = np.array([_key(seed, stream, 0), _key(seed, stream, 1), _key(seed, ROULETTE_STREAM + 1, 0)], np.int64)
+
+    group = max(1, min(int(group_size), P))
+    if rule.kind == K.NO_RULE:
+        round_size = int(min(int(goal_np.max()) if not traced_budget else int(limit_np.max()), max(64, 16384 // group)))
+    else:
+        round_size = rule.round_size
+    round_size = max(1, min(round_size, int(limit_np.max() if traced_budget else goal_np.max())))
+    pixels = int((2 * rule.heights * rule.heights).sum()) if rule.kind != K.NO_RULE else 1
+    budget = K.TRACED if traced_budget else K.CANDIDATES
+
+    if scene is None:
+        emissive, face_radiance, trace = False, np.zeros((1, 3), np.float32), None
+    else:
+        emissive = scene.emissive
+        face_radiance = np.ascontiguousarray(scene._face_radiance.numpy(), np.float32)
+        query = "INTERSECT" if emissive else "OCCLUDED"
+        embree = scene._embree
+
+        def trace(o: np.ndarray, d: np.ndarray) -> np.ndarray:
+            return embree.run(o, d, query=query)
+
+    local = threading.local()
+    no_hit = np.full(group * round_size, -1, np.int32)
+
+    def run_group(g0: int) -> int:
+        ws = getattr(local, "ws", None)
+        if ws is None:
+            ws = local.ws = _Workspace(group, pixels, group * round_size)
+        points = np.arange(g0, min(P, g0 + group), dtype=np.int64)
+        G = len(points)
+        current = ws.current[:G]
+        current += 1.0  # empty maps: one epoch bump per slot
+        stats = ws.stats[:G]
+        stats[:] = 0.0
+        active = np.ones(G, np.bool_)
+        still = G
+        while still:
+            n = K.draw_round(
+                points, active, round_size, budget, goal_np, limit_np, done, sums.traced, normals_np, origins_np,
+                seq_kind, keys, base.kind, base.fraction,
+                marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb,
+                rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min,
+                ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
+            )
+            if n < 0:
+                raise FloatingPointError("the paper rule produced a non-finite acceptance")
+            hit = trace(ws.ray_o[:n], ws.ray_d[:n]) if (trace is not None and n) else no_hit[:n]
+            still = K.update_round(
+                points, active, budget, goal_np, limit_np, n, hit, emissive, face_radiance,
+                ws.ray_slot, ws.ray_wi, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
+                sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, done,
+                rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets,
+            )
+            if still < 0:
+                raise ValueError("ratings must be finite and non-negative")
+        if progress is not None:
+            progress(G)
+        return G
+
+    starts = range(0, P, group)
+    threads = max(1, int(threads or os.cpu_count() or 1))
+    if threads == 1 or len(starts) == 1:
+        for g0 in starts:
+            run_group(g0)
+    else:
+        with ThreadPoolExecutor(min(threads, len(starts))) as pool:
+            for _ in pool.map(run_group, starts):
+                pass
+    return sums

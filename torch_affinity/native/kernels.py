@@ -1,0 +1,552 @@
+"""The fused per-candidate loops of the native engine, compiled with Numba.
+
+Each function repeats, operation for operation, the arithmetic of the torch reference it names
+(``sequences``, ``samplers.environment``, ``samplers.cosine``, ``samplers.mixture``,
+``samplers.affinity``, ``affinity_map``, ``gather._Moments``), so both engines make the same
+decisions and agree on every estimate up to the order of float64 sums. Everything runs with
+``nogil=True`` (threads own groups of points end to end) and ``cache=True`` (compiled once per
+machine, loaded from disk by later processes).
+
+Sampler kinds: :data:`ENV`, :data:`COSINE`, :data:`MIXTURE` (environment with probability
+``fraction``, else cosine). Rule kinds: :data:`NO_RULE` (a = 1), :data:`PAPER`, :data:`EFFICIENT`.
+Sequence kinds: :data:`HALTON`, :data:`RANDOM`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+ENV, COSINE, MIXTURE = 0, 1, 2
+NO_RULE, PAPER, EFFICIENT = 0, 1, 2
+HALTON, RANDOM = 0, 1
+CANDIDATES, TRACED = 0, 1
+
+TWO_PI = 2.0 * math.pi
+INV_PI = 1.0 / math.pi
+INSIDE = 1.0 - 2.0**-32
+MIX_TOP = 1.0 - 2.0**-53
+MIN_AFFINITY = 1e-6
+LUM_R, LUM_G, LUM_B = 0.2126, 0.7152, 0.0722
+MASK32 = 0xFFFFFFFF
+
+_jit = njit(cache=True, nogil=True, error_model="numpy")
+_inline = njit(cache=True, nogil=True, error_model="numpy", inline="always")
+
+
+@_inline
+def hash32(x):
+    """``sequences.hash32``: the lowbias32 finaliser on a 32-bit value held in an int64."""
+    x = x & MASK32
+    x = x ^ (x >> 16)
+    x = (x * 0x7FEB352D) & MASK32
+    x = x ^ (x >> 15)
+    x = (x * 0x846CA68B) & MASK32
+    return x ^ (x >> 16)
+
+
+@_inline
+def hash_unit(point_hash, counter):
+    """``sequences._hash_to_unit``: float64 in [0, 1)."""
+    return float(hash32(point_hash + counter * 0x27D4EB2F)) * 2.0**-32
+
+
+@_inline
+def radical_inverse(index, base):
+    """``sequences.radical_inverse`` of one index (same operations, same rounding)."""
+    result = 0.0
+    scale = 1.0 / base
+    i = index
+    while i > 0:
+        result += float(i % base) * scale
+        i = i // base
+        scale /= base
+    return result
+
+
+@_inline
+def frac_sum(a, b):
+    """``(a + b).frac_()`` of two numbers in [0, 1)."""
+    s = a + b
+    return s - math.floor(s)
+
+
+@_inline
+def invert_cdf(cdf, guide, u, row, bins, buckets, steps):
+    """``kernels.invert_cdf`` for one ``u``."""
+    cell = int(u * buckets)
+    if cell > buckets - 1:
+        cell = buckets - 1
+    if cell < 0:
+        cell = 0
+    cell += row * (buckets + 1)
+    lo = guide[cell]
+    hi = guide[cell + 1]
+    base = row * (bins + 1)
+    for _ in range(steps):
+        mid = (lo + hi + 1) >> 1
+        if cdf[base + mid] <= u:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
+@_inline
+def clamp(x, lo, hi):
+    return lo if x < lo else (hi if x > hi else x)
+
+
+@_inline
+def env_pixel(wx, wy, wz, R, H, W):
+    """``EnvironmentMap.pixel_index`` of one world direction: map frame, angles, pixel."""
+    mx = wx * R[0] + wy * R[3] + wz * R[6]
+    my = wx * R[1] + wy * R[4] + wz * R[7]
+    mz = wx * R[2] + wy * R[5] + wz * R[8]
+    theta = math.acos(clamp(mz, -1.0, 1.0))
+    phi = math.atan2(my, mx)
+    if phi < 0:
+        phi += TWO_PI
+    if phi >= TWO_PI:
+        phi = 0.0
+    row = int(theta * (H / math.pi))
+    col = int(phi * (W / TWO_PI))
+    return clamp(row, 0, H - 1) * W + clamp(col, 0, W - 1)
+
+
+@_inline
+def sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, shape, R):
+    """``samplers.environment._choose_pixels`` and ``_directions`` for one candidate.
+
+    Returns ``(x, y, z, pixel)``: the world direction and the flat pixel index.
+    """
+    H, W, Gm, Gc, steps_m, steps_c = shape[0], shape[1], shape[2], shape[3], shape[4], shape[5]
+    row = invert_cdf(marginal, m_guide, u0, 0, H, Gm, steps_m)
+    c0 = marginal[row]
+    c1 = marginal[row + 1]
+    width = c1 - c0
+    if width < 1e-300:
+        width = 1e-300
+    f0 = clamp((u0 - c0) / width, 0.0, 1.0)
+    top = 1.0 if row == H - 1 else INSIDE
+    if f0 > top:
+        f0 = top
+    e0 = cos_edges[row]
+    cos_t = e0 + f0 * (cos_edges[row + 1] - e0)
+    col = invert_cdf(conditional, c_guide, u1, row, W, Gc, steps_c)
+    d0 = conditional[row * (W + 1) + col]
+    d1 = conditional[row * (W + 1) + col + 1]
+    width = d1 - d0
+    if width < 1e-300:
+        width = 1e-300
+    f1 = clamp((u1 - d0) / width, 0.0, INSIDE)
+    phi = (col + f1) * (TWO_PI / W)
+    s = 1.0 - cos_t * cos_t
+    sin_t = math.sqrt(s if s > 0.0 else 0.0)
+    a = sin_t * math.cos(phi)
+    b = sin_t * math.sin(phi)
+    c = cos_t
+    x = R[0] * a + R[1] * b + R[2] * c
+    y = R[3] * a + R[4] * b + R[5] * c
+    z = R[6] * a + R[7] * b + R[8] * c
+    return x, y, z, row * W + col
+
+
+@_inline
+def sample_cosine(u0, u1, nx, ny, nz):
+    """``warp.square_to_cosine_hemisphere`` then ``warp.to_world``: ``(x, y, z, local cos)``."""
+    r = math.sqrt(u0)
+    phi = TWO_PI * u1
+    s = 1.0 - u0
+    lz = math.sqrt(s if s > 0.0 else 0.0)
+    lx = r * math.cos(phi)
+    ly = r * math.sin(phi)
+    sign = 1.0 if nz >= 0 else -1.0
+    a = -1.0 / (sign + nz)
+    b = nx * ny * a
+    sx, sy, sz = 1.0 + sign * nx * nx * a, sign * b, -sign * nx
+    tx, ty, tz = b, sign + ny * ny * a, -ny
+    x = lx * sx + ly * tx + lz * nx
+    y = lx * sy + ly * ty + lz * ny
+    z = lx * sz + ly * tz + lz * nz
+    return x, y, z, lz
+
+
+@_inline
+def cosine_weight(x, y, z, nx, ny, nz, pdf):
+    """``samplers.record.cosine_weight``: ``cos / pdf``, 0 outside the support."""
+    cos = x * nx + y * ny + z * nz
+    if cos > 0 and pdf > 0:
+        return cos / pdf
+    return 0.0
+
+
+@_inline
+def direction_angles(x, y, z, wrap):
+    """theta and phi of a unit direction (``warp.direction_to_spherical`` when ``wrap``)."""
+    theta = math.acos(clamp(z, -1.0, 1.0))
+    phi = math.atan2(y, x)
+    if phi < 0:
+        phi += TWO_PI
+    if wrap and phi >= TWO_PI:
+        phi = 0.0
+    return theta, phi
+
+
+@_inline
+def paper_pixel(theta, phi, slot, level, heights, offsets, pixels_per_slot):
+    """``AffinityMap.pixels`` at one level."""
+    h = heights[level]
+    row = clamp(int(theta * (h / math.pi)), 0, h - 1)
+    col = clamp(int(phi * (2 * h / TWO_PI)), 0, 2 * h - 1)
+    return slot * pixels_per_slot + offsets[level] + row * (2 * h) + col
+
+
+@_inline
+def efficient_cell(x, y, z, slot, height):
+    """The cell index of ``samplers.affinity._efficient_acceptance``."""
+    theta, phi = direction_angles(x, y, z, False)
+    row = clamp(int(theta * (height / math.pi)), 0, height - 1)
+    col = clamp(int(phi * (height / math.pi)), 0, 2 * height - 1)
+    return slot * (2 * height * height) + row * (2 * height) + col
+
+
+@_inline
+def luminance(r, g, b):
+    return r * LUM_R + g * LUM_G + b * LUM_B
+
+
+@_jit
+def draw_round(
+    points, active, K, budget, goal, limit, done, n_traced, normals, origins,
+    seq_kind, keys, samp_kind, fraction,
+    marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb,
+    rule_kind, current, cells, stats, rule_f, heights, offsets, a_min,
+    ray_slot, ray_o, ray_d, ray_wi, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
+):
+    """One round of K candidates for every active slot of a group: numbers, base sample,
+    support test, acceptance, roulette, and append of the kept rays.
+
+    Args:
+        points: (G,) int64 global point ids of the group's slots; active: (G,) bool.
+        K: candidates per slot this round; budget: :data:`CANDIDATES` or :data:`TRACED`.
+        goal: (P,) int64 candidates (or traced rays) to reach; limit: (P,) int64 candidate cap.
+        done: (P,) int64 candidates drawn so far (indexes the sequences); n_traced: (P,)
+            int64 rays traced so far.
+        normals: (P, 3) float64; origins: (P, 3) float32 offset ray origins.
+        seq_kind, keys: numbers; ``keys`` (3,) int64: the direction keys of dims 0 and 1
+            (stream 0 of the Halton shifts, or stream 1 of random numbers), then the roulette
+            key (stream 8); see ``sequences.hash_uniform``.
+        samp_kind, fraction, marginal .. rgb: the base sampler (its tables, float64/int32).
+        rule_kind: the acceptance rule; current: (G,) float64 epoch of each slot's map;
+            cells: (G * pixels, 4) float64 map records (epoch, then the channels: ``sum r w``,
+            ``sum w``, and the efficient rule's ``sum u_pred^2 w``), one cache line each; a
+            record whose epoch is not its slot's is empty; stats: (G, 4) float64 per-slot sums of the efficient
+            rule (candidates, u / a, u^2 / a, u_pred^2 / a) and (G, 3) derived for this round;
+            rule_f: (5,) float64 (prior, tol, floor, cost, height) ; heights/offsets/a_min:
+            the paper rule's pyramid.
+        ray_*: output buffers of at least (active slots) x K rays.
+        counted: (G,) int64 output, candidates counted this round per slot; first_ray: (G,)
+            int64 output, the buffer index of the slot's candidate 0 (-1: not traced).
+
+    Returns:
+        Rays written to the buffers; -1 if the paper rule met a non-finite acceptance.
+    """
+    G = points.shape[0]
+    H, W = shape[0], shape[1]
+    n_rays = 0
+    prior, floor_, cost = rule_f[0], rule_f[2], rule_f[3]
+    height = int(rule_f[4])
+    levels = heights.shape[0]
+    pixels_per_slot = 0
+    for level in range(levels):
+        pixels_per_slot += 2 * heights[level] * heights[level]
+    for g in range(G):
+        counted[g] = 0
+        first_ray[g] = -1
+        if not active[g]:
+            continue
+        p = points[g]
+        nx, ny, nz = normals[p, 0], normals[p, 1], normals[p, 2]
+        start = done[p]
+        # Per-point numbers: Halton shifts (dims 0, 1) or random-stream point hashes.
+        h0 = hash32(p ^ keys[0])
+        h1 = hash32(p ^ keys[1])
+        hr = hash32(p ^ keys[2])
+        shift0 = hash_unit(h0, 0)
+        shift1 = hash_unit(h1, 0)
+        # Efficient rule: the point's statistics before the round.
+        scale = 0.0
+        prior_m2 = 0.0
+        inv_pred = 0.0
+        if rule_kind == EFFICIENT:
+            n = stats[g, 0]
+            n1 = n if n > 1.0 else 1.0
+            m2 = stats[g, 2] / n1
+            mean = stats[g, 1] / n1
+            var = m2 - mean * mean
+            if m2 <= 0 and n > 0:
+                m2 = 1.0
+                var = 1.0
+            if var > 0:
+                scale = math.sqrt(cost / (var if var > 1e-300 else 1e-300))
+            prior_m2 = prior * m2
+            mp = stats[g, 3]
+            inv_pred = 1.0 / (mp if mp > 1e-300 else 1e-300)
+        if budget == CANDIDATES:
+            remaining = goal[p] - start
+            k_max = K if K < remaining else remaining
+        else:
+            remaining = goal[p] - n_traced[p]
+            cap = limit[p] - start
+            k_max = K if K < cap else cap
+        kept = 0
+        n_counted = 0
+        for j in range(k_max):
+            if budget == TRACED and kept >= remaining:
+                break
+            n_counted += 1
+            c = start + j
+            if seq_kind == HALTON:
+                u0 = frac_sum(radical_inverse(c, 2), shift0)
+                u1 = frac_sum(radical_inverse(c, 3), shift1)
+            else:
+                u0 = hash_unit(h0, c)
+                u1 = hash_unit(h1, c)
+            # Base sample.
+            if samp_kind == ENV:
+                x, y, z, pix = sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, shape, R)
+                pdf = pixel_pdf[pix]
+                cos = x * nx + y * ny + z * nz
+                bw = cos / pdf if (cos > 0 and pdf > 0) else 0.0
+            elif samp_kind == COSINE:
+                x, y, z, lz = sample_cosine(u0, u1, nx, ny, nz)
+                bw = math.pi if lz > 0 else 0.0
+                pix = -1
+            else:
+                if u0 < fraction:
+                    v0 = u0 / (fraction if fraction > 1e-300 else 1e-300)
+                    v0 = clamp(v0, 0.0, MIX_TOP)
+                    x, y, z, pix = sample_env(v0, u1, marginal, m_guide, conditional, c_guide, cos_edges, shape, R)
+                    pa = pixel_pdf[pix]
+                    cs = x * nx + y * ny + z * nz
+                    pb = (cs if cs > 0.0 else 0.0) * INV_PI
+                else:
+                    rest = 1.0 - fraction
+                    v0 = (u0 - fraction) / (rest if rest > 1e-300 else 1e-300)
+                    v0 = clamp(v0, 0.0, MIX_TOP)
+                    x, y, z, lz = sample_cosine(v0, u1, nx, ny, nz)
+                    pix = env_pixel(x, y, z, R, H, W)
+                    pa = pixel_pdf[pix]
+                    pb = (lz if lz > 0.0 else 0.0) * INV_PI
+                pdf = fraction * pa + (1.0 - fraction) * pb
+                bw = cosine_weight(x, y, z, nx, ny, nz, pdf)
+            if bw <= 0:
+                continue  # outside the BSDF support (or nothing to sample): counted, not traced
+            # Acceptance from the map as it was before the round.
+            a = 1.0
+            if rule_kind == EFFICIENT:
+                if scale > 0:
+                    cell = efficient_cell(x, y, z, g, height)
+                    s2 = 0.0
+                    t = 0.0
+                    share = 0.0
+                    if cells[cell, 0] == current[g]:
+                        s2 = cells[cell, 1]
+                        t = cells[cell, 2]
+                        share = cells[cell, 3] * inv_pred
+                    a = scale * math.sqrt((s2 + prior_m2) / (t + prior))
+                    sh2 = share * share
+                    if sh2 > a:
+                        a = sh2
+                    a = clamp(a, floor_, 1.0)
+            elif rule_kind == PAPER:
+                theta, phi = direction_angles(x, y, z, True)
+                for level in range(levels):
+                    q = paper_pixel(theta, phi, g, level, heights, offsets, pixels_per_slot)
+                    if cells[q, 0] == current[g]:
+                        den = cells[q, 2] + prior
+                        a_t = (cells[q, 1] + prior) / (den if den > 1e-300 else 1e-300)
+                        if a_t > 1.0:
+                            a_t = 1.0
+                        a = a_min[level] + a_t * (1.0 - a_min[level])
+                        break
+                if a < MIN_AFFINITY:
+                    a = MIN_AFFINITY
+                if not (a == a):
+                    return -1
+            if rule_kind != NO_RULE:
+                xi = hash_unit(hr, c)
+                if not (xi < a):
+                    continue
+            # Kept: append the ray.
+            if pix < 0:
+                pix = env_pixel(x, y, z, R, H, W)
+            if j == 0:
+                first_ray[g] = n_rays
+            ray_slot[n_rays] = g
+            ray_o[n_rays, 0] = origins[p, 0]
+            ray_o[n_rays, 1] = origins[p, 1]
+            ray_o[n_rays, 2] = origins[p, 2]
+            ray_d[n_rays, 0] = np.float32(x)
+            ray_d[n_rays, 1] = np.float32(y)
+            ray_d[n_rays, 2] = np.float32(z)
+            ray_wi[n_rays, 0] = x
+            ray_wi[n_rays, 1] = y
+            ray_wi[n_rays, 2] = z
+            ray_bw[n_rays] = bw
+            ray_a[n_rays] = a
+            ray_w[n_rays] = bw / a
+            ray_Le[n_rays, 0] = rgb[pix, 0]
+            ray_Le[n_rays, 1] = rgb[pix, 1]
+            ray_Le[n_rays, 2] = rgb[pix, 2]
+            n_rays += 1
+            kept += 1
+        counted[g] = n_counted
+    return n_rays
+
+
+@_jit
+def update_round(
+    points, active, budget, goal, limit, n_rays, hit, emissive, face_radiance,
+    ray_slot, ray_wi, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
+    count, shift, sum1, sum2, n_traced, done,
+    rule_kind, current, cells, stats, rule_f, heights, offsets,
+):
+    """Fold one round's trace into the moments, the traced counts and the rule's state.
+
+    Args:
+        points: (G,) int64; active: (G,) bool, updated here; budget, goal, limit: as in
+            :func:`draw_round`; n_rays: rays in the buffers; hit: (n,) int32 Embree answers
+            (OCCLUDED: 0 hit, -1 free; INTERSECT: the primitive id or -1); emissive: whether
+            ``hit`` holds primitive ids; face_radiance: (F, 3) float32.
+        ray_*, counted, first_ray: from :func:`draw_round`.
+        count, shift, sum1, sum2: (P,) int64 and (P, 3) float64 moments (``gather._Moments``).
+        n_traced, done: (P,) int64 totals, advanced here.
+        rule_kind .. offsets: the rule's state, as in :func:`draw_round`.
+
+    Returns:
+        The slots still active, or -1 when a rating is negative or not finite.
+    """
+    G = points.shape[0]
+    levels = heights.shape[0]
+    prior = rule_f[0]
+    height = int(rule_f[4])
+    pixels_per_slot = 0
+    for level in range(levels):
+        pixels_per_slot += 2 * heights[level] * heights[level]
+    # The moments' shift: the value of each point's very first candidate.
+    for g in range(G):
+        p = points[g]
+        if counted[g] > 0 and count[p] == 0:
+            r = first_ray[g]
+            for ch in range(3):
+                shift[p, ch] = 0.0
+            if r >= 0:
+                w = ray_w[r]
+                if emissive:
+                    if hit[r] >= 0:
+                        for ch in range(3):
+                            shift[p, ch] = np.float64(face_radiance[hit[r], ch]) * w
+                    else:
+                        for ch in range(3):
+                            shift[p, ch] = np.float64(ray_Le[r, ch]) * w
+                elif hit[r] != 0:
+                    for ch in range(3):
+                        shift[p, ch] = np.float64(ray_Le[r, ch]) * w
+    traced_here = np.zeros(G, np.int64)
+    for r in range(n_rays):
+        g = ray_slot[r]
+        p = points[g]
+        traced_here[g] += 1
+        w = ray_w[r]
+        if emissive:
+            occluded = hit[r] >= 0
+            if occluded:
+                L0, L1, L2 = face_radiance[hit[r], 0], face_radiance[hit[r], 1], face_radiance[hit[r], 2]
+            else:
+                L0, L1, L2 = ray_Le[r, 0], ray_Le[r, 1], ray_Le[r, 2]
+            value_w = w
+        else:
+            occluded = hit[r] == 0
+            L0, L1, L2 = ray_Le[r, 0], ray_Le[r, 1], ray_Le[r, 2]
+            value_w = 0.0 if occluded else w
+        d0 = np.float64(L0) * value_w - shift[p, 0]
+        d1 = np.float64(L1) * value_w - shift[p, 1]
+        d2 = np.float64(L2) * value_w - shift[p, 2]
+        sum1[p, 0] += d0
+        sum1[p, 1] += d1
+        sum1[p, 2] += d2
+        sum2[p, 0] += d0 * d0
+        sum2[p, 1] += d1 * d1
+        sum2[p, 2] += d2 * d2
+        if rule_kind == NO_RULE:
+            continue
+        # Returned radiance (0 behind a black occluder) and the prediction.
+        if value_w > 0:
+            got = luminance(np.float64(L0), np.float64(L1), np.float64(L2))
+        else:
+            got = 0.0
+        want = luminance(np.float64(ray_Le[r, 0]), np.float64(ray_Le[r, 1]), np.float64(ray_Le[r, 2]))
+        a = ray_a[r]
+        inv_a = 1.0 / a
+        x, y, z = ray_wi[r, 0], ray_wi[r, 1], ray_wi[r, 2]
+        theta, phi = direction_angles(x, y, z, True)
+        if rule_kind == PAPER:
+            rating = got / want if want > 0 else (1.0 if got > 0 else 0.0)
+            if not (rating >= 0.0) or rating == math.inf:
+                return -1
+            for level in range(levels):
+                q = paper_pixel(theta, phi, g, level, heights, offsets, pixels_per_slot)
+                if cells[q, 0] != current[g]:
+                    cells[q, 1] = 0.0
+                    cells[q, 2] = 0.0
+                    cells[q, 0] = current[g]
+                cells[q, 1] += rating * inv_a
+                cells[q, 2] += inv_a
+        else:
+            bw = ray_bw[r]
+            u = got * bw
+            u_pred = want * bw
+            q = paper_pixel(theta, phi, g, 0, heights, offsets, pixels_per_slot)
+            if cells[q, 0] != current[g]:
+                cells[q, 1] = 0.0
+                cells[q, 2] = 0.0
+                cells[q, 3] = 0.0
+                cells[q, 0] = current[g]
+            uu = u * u
+            cells[q, 1] += uu * inv_a
+            cells[q, 2] += inv_a
+            cells[q, 3] += u_pred * u_pred * inv_a
+            stats[g, 1] += u / a
+            stats[g, 2] += uu / a
+            stats[g, 3] += u_pred * u_pred / a
+    # Candidates counted but not traced: value 0, d = -shift.
+    for g in range(G):
+        p = points[g]
+        c = counted[g]
+        if c == 0:
+            continue
+        zeros = c - traced_here[g]
+        if zeros > 0:
+            for ch in range(3):
+                s = shift[p, ch]
+                sum1[p, ch] -= zeros * s
+                sum2[p, ch] += zeros * (s * s)
+        count[p] += c
+        done[p] += c
+        n_traced[p] += traced_here[g]
+        if rule_kind == EFFICIENT:
+            stats[g, 0] += c
+    still = 0
+    for g in range(G):
+        p = points[g]
+        if active[g]:
+            if budget == CANDIDATES:
+                active[g] = done[p] < goal[p]
+            else:
+                active[g] = n_traced[p] < goal[p] and done[p] < limit[p]
+            still += active[g]
+    return still
