@@ -27,8 +27,8 @@ import numpy as np
 import torch
 
 from torch_affinity import EnvironmentSampler, gather_irradiance
-from torch_affinity.gather import _Moments, check_points, shade, traced_directions, traced_origins, traced_rays
-from torch_affinity.kernels import compile_enabled
+from torch_affinity.estimator import Moments as _Moments, shade, traced_directions, traced_origins, traced_rays
+from torch_affinity.gather import check_points
 from torch_affinity.scene import DEFAULT_RAY_EPSILON, offset_origins
 from torch_affinity.scenes import sphere_shadow
 from torch_affinity.sequences import make_sequence
@@ -136,7 +136,7 @@ def measure(points_per_side: int, rays: int, repeat: int, tile_rays: int) -> dic
         "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
         "scene": {"name": built.name, "triangles": scene.n_triangles, "points": P, "candidates_per_point": rays},
         "threads": {"torch": torch.get_num_threads(), "embree_pool": scene.threads},
-        "compiled": compile_enabled(),
+        "compiled": False,
         "first_call_seconds": first_call,
         "candidates": candidates,
         "traced_rays": n_rays,

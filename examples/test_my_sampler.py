@@ -40,13 +40,6 @@ F64 = torch.float64
 UP = torch.tensor([0.0, 0.0, 1.0], dtype=F64)
 
 
-@pytest.fixture(autouse=True)
-def eager_kernels(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Run the package's kernels eagerly: ``torch.compile`` would spend seconds compiling them
-    for batches of test size (>= 32768 rows), which a test never wins back."""
-    monkeypatch.setenv("TORCH_AFFINITY_COMPILE", "0")
-
-
 # --------------------------------------------------------------------------------------------
 # Maps made in the test (no files): radiance evaluated at the pixel centres of a lat-long map.
 

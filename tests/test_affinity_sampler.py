@@ -1,4 +1,4 @@
-"""Statistical tests of the adaptive (affinity-map) sampler in :func:`gather_adaptive`.
+"""Statistical tests of the adaptive (affinity-map) sampler, run on the native engine.
 
 Every closed form is derived in its builder below. Shading points are identical copies of one
 point (the origin, normal +Z unless stated), so the per-point estimates are i.i.d.: each point
@@ -7,9 +7,7 @@ points as replicates. Every unbiasedness test also asserts that it could see a 1
 (``detectable_relative_bias < 0.01``) and, where something is occluded, that the roulette really
 rejected candidates (otherwise a roulette bug would go unseen).
 
-The kernels of :mod:`torch_affinity.kernels` run eagerly here (``TORCH_AFFINITY_COMPILE=0``):
-compiling costs seconds per process, and the compiled path's equality with the eager one is
-tested elsewhere. Torch runs one intra-op thread here (restored after the module).
+Torch runs one intra-op thread here (restored after the module).
 """
 
 from __future__ import annotations
@@ -26,16 +24,16 @@ import trimesh
 
 import torch_affinity as ta
 from torch_affinity import affinity_map
-from torch_affinity.adaptive import gather_adaptive
 from torch_affinity.affinity_map import MIN_AFFINITY
 from torch_affinity.samplers.affinity import AffinitySampler, luminance_ratio
 from torch_affinity.scenes import ground_plane, hot_pixel_map, one_pixel_sun, open_sky, window_room
 from torch_affinity.testing import assert_unbiased, detectable_relative_bias
 
 
-@pytest.fixture(autouse=True)
-def _eager_kernels(monkeypatch) -> None:
-    monkeypatch.setenv("TORCH_AFFINITY_COMPILE", "0")
+def gather_adaptive(scene, positions, normals, sampler, rays, tile_points: int | None = None, **kwargs) -> ta.GatherResult:
+    """The statistical tests run on the default (native) engine; ``tile_points`` is its group size.
+    ``tests/test_engines.py`` checks the torch reference against it."""
+    return ta.gather_irradiance(scene, positions, normals, sampler, rays, group_size=tile_points or 128, **kwargs)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -870,16 +868,16 @@ def test_bad_budgets_are_refused() -> None:
     with pytest.raises(ValueError):
         gather_adaptive(c.scene, pos, nrm, s, 16, budget="nope")
     with pytest.raises(ValueError):
-        gather_adaptive(c.scene, pos, nrm, ta.PowerMISSampler(ta.EnvironmentSampler(c.env), ta.CosineSampler(c.env)), 16)
+        gather_adaptive(c.scene, pos, nrm, ta.PowerMISSampler(ta.EnvironmentSampler(c.env), ta.CosineSampler(c.env)), 16, budget="traced")
 
 
 @pytest.mark.parametrize("budget", ["candidates", "traced"])
 def test_public_entry_point_routes_to_the_round_loop(budget: str) -> None:
-    """``ta.gather_irradiance`` with an ``AffinitySampler`` is the adaptive gather."""
+    """``ta.gather_irradiance`` with an ``AffinitySampler`` is the adaptive gather on both engines."""
     c = case("half_plane")
     pos, nrm = up_points(64)
     s = lambda: ta.AffinitySampler(make_base("mixture", c.env), **PAPER)  # noqa: E731
     a = ta.gather_irradiance(c.scene, pos, nrm, s(), 96, budget=budget, seed=5)
-    b = gather_adaptive(c.scene, pos, nrm, s(), 96, budget=budget, seed=5)
-    assert torch.equal(a.irradiance, b.irradiance)
+    b = ta.gather_irradiance(c.scene, pos, nrm, s(), 96, budget=budget, seed=5, engine="torch")
+    torch.testing.assert_close(a.irradiance, b.irradiance, rtol=1e-9, atol=0)
     assert torch.equal(a.traced, b.traced) and torch.equal(a.candidates, b.candidates)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from torch_affinity import dataset, kernels
+from torch_affinity import dataset
 from torch_affinity.cli import main
 from torch_affinity.dataset import Job, View, derive_seed, generate_dataset, load_jobs, regenerate_item, sha256_file
 from torch_affinity.exr import read_exr, read_exr_header, write_exr
@@ -36,12 +36,6 @@ height = 12
 name = "{sampler}"
 rays = 8
 """
-
-
-@pytest.fixture(autouse=True)
-def eager_kernels(monkeypatch) -> None:
-    """Run the gather's kernels eagerly: compiling costs seconds."""
-    monkeypatch.setenv(kernels.COMPILE_VARIABLE, "0")
 
 
 @pytest.fixture(scope="module")
@@ -81,9 +75,7 @@ def arrays_equal(a: Path, b: Path) -> bool:
 def reference(assets: Path, tmp_path_factory) -> tuple[Path, dataset.Manifest]:
     """One uninterrupted in-process run."""
     out = tmp_path_factory.mktemp("reference")
-    with pytest.MonkeyPatch.context() as mp:  # module-scoped: the autouse fixture is not active here
-        mp.setenv(kernels.COMPILE_VARIABLE, "0")
-        manifest = generate_dataset(make_jobs(assets), out, noisy_rays=NOISY, target_rays=TARGET, seed=7, progress=False)
+    manifest = generate_dataset(make_jobs(assets), out, noisy_rays=NOISY, target_rays=TARGET, seed=7, progress=False)
     return out, manifest
 
 

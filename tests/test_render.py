@@ -16,7 +16,6 @@ import torch
 import trimesh
 
 from torch_affinity import CosineSampler, EnvironmentMap, EnvironmentSampler, Scene
-from torch_affinity import kernels
 from torch_affinity.camera import PinholeCamera, primary_hits
 from torch_affinity.cli import main
 from torch_affinity.exr import read_exr, read_exr_header, write_exr
@@ -25,12 +24,6 @@ from torch_affinity.render import Image, image_channels, render, write_image_exr
 from torch_affinity.scenefile import load_scene_file
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(autouse=True)
-def eager_kernels(monkeypatch) -> None:
-    """Run the gather's kernels eagerly: compiling costs seconds (the compiled path is tested in test_kernels)."""
-    monkeypatch.setenv(kernels.COMPILE_VARIABLE, "0")
 
 
 def quad(half: float = 1.0, z: float = 0.0, flip: bool = False) -> trimesh.Trimesh:
@@ -570,7 +563,7 @@ def test_cli_failures_leave_no_output(assets: Path, tmp_path: Path, capsys, monk
 
 
 def test_cli_module_subprocess(assets: Path, tmp_path: Path) -> None:
-    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), TORCH_AFFINITY_COMPILE="0")
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     broken = write_scene(assets, edit("rays = 8", "rays = -1"), "sub-broken.toml")
     r = subprocess.run([sys.executable, "-m", "torch_affinity", "render", str(broken), "--out", str(tmp_path / "x.exr")],
                        capture_output=True, text=True, env=env, timeout=120)

@@ -1,38 +1,32 @@
-"""Batched irradiance gathering at many shading points with a base direction sampler."""
+"""Batched irradiance gathering at many shading points: the public entry point.
+
+:func:`gather_irradiance` validates its inputs, resolves the budget (the ``"predicted"`` pilot
+pass) and runs one of two engines on the same data:
+
+- ``"native"`` (default): :mod:`torch_affinity.native`, the round loop as fused compiled passes
+  over fixed groups of points, threads owning groups end to end;
+- ``"torch"``: :mod:`torch_affinity.torch_engine`, the tensorized reference.
+
+Both make the same decisions from the same numbers (tests compare them point by point).
+"""
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
-import numpy as np
 import torch
 
-from .kernels import kernel
+from .estimator import GatherResult, Moments
+from .native import engine as native
+from .samplers import AffinitySampler
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
-from .sequences import make_sequence
+from .torch_engine import gather_rounds, gather_tiles
 
+PILOT_SEED = 0x5BD1E995
+"""Mixed into the seed of the pilot pass of the ``"predicted"`` budget."""
 
-@dataclass
-class GatherResult:
-    """Per-point irradiance estimates.
-
-    Attributes:
-        irradiance: (P, 3) float64 estimate of E per RGB channel.
-        variance: (P, 3) float64 estimated variance of each estimate (sample variance of the
-            candidates' values / candidates; ``inf`` with a single candidate). With Halton
-            numbers this is the conservative i.i.d. formula.
-        traced: (P,) int64 rays traced (candidates inside the BSDF support, all rays of the
-            candidate for multi-ray estimators).
-        candidates: (P,) int64 candidates drawn.
-        seconds: wall time of the gather.
-    """
-
-    irradiance: torch.Tensor
-    variance: torch.Tensor
-    traced: torch.Tensor
-    candidates: torch.Tensor
-    seconds: float
+ENGINES = ("native", "torch")
+BUDGETS = ("candidates", "traced", "predicted")
 
 
 def check_points(positions: torch.Tensor, normals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -67,73 +61,6 @@ def check_points(positions: torch.Tensor, normals: torch.Tensor) -> tuple[torch.
     return positions, normals / length[:, None]
 
 
-@kernel
-def _shifted_sums(values: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-point sums of ``d`` and ``d * d``, ``d = sum_s values * scale - shift`` per candidate.
-
-    Args:
-        values: (R, K, S, 3) float32 or float64 radiance of the S rays of K candidates.
-        scale: (R, K, S) float64 weights; shift: (R, 3) float64.
-
-    Returns:
-        Two (R, 3) float64 tensors.
-    """
-    # Channel first: with channel-major values (as the environment sampler's Le) every
-    # reduction reads contiguous memory.
-    d = (values.permute(3, 0, 1, 2).to(torch.float64) * scale).sum(3) - shift.T[:, :, None]  # (3, R, K)
-    return d.sum(2).T, (d * d).sum(2).T
-
-
-class _Moments:
-    """Per-point float64 sums of candidate values, shifted by the first value for stability.
-
-    The shift makes the variance of a constant integrand exactly zero and avoids cancellation.
-    """
-
-    def __init__(self, n_points: int) -> None:
-        self.shift = torch.zeros(n_points, 3, dtype=torch.float64)
-        self.sum = torch.zeros(n_points, 3, dtype=torch.float64)
-        self.sum_sq = torch.zeros(n_points, 3, dtype=torch.float64)
-        self.count = torch.zeros(n_points, dtype=torch.int64)
-
-    def add(self, rows: torch.Tensor, values: torch.Tensor, scale: torch.Tensor | None = None, counted: torch.Tensor | None = None) -> None:
-        """Add the candidate values ``values * scale`` of points ``rows`` (first call sets the shift).
-
-        Args:
-            rows: (R,) int64 point ids.
-            values: (R, K, 3) candidate values, or (R, K, S, 3) values of S rays per candidate
-                (summed per candidate); float32 or float64.
-            scale: optional (R, K) or (R, K, S) float64 factors of ``values``.
-            counted: optional (R, K) bool: only these candidates count (the first of every
-                point's first call must).
-        """
-        if values.ndim == 3:
-            values = values[:, :, None]
-            scale = None if scale is None else scale[:, :, None]
-        R, K, S = values.shape[:3]
-        scale = torch.ones((), dtype=torch.float64).expand(R, K, S) if scale is None else scale.to(torch.float64)
-        first_value = (values[:, 0].to(torch.float64) * scale[:, 0, :, None]).sum(1)
-        first = self.count[rows] == 0
-        self.shift[rows] = torch.where(first[:, None], first_value, self.shift[rows])
-        if counted is None or bool(counted.all()):
-            s1, s2 = _shifted_sums(R * K * S, values, scale, self.shift[rows])
-            self.count[rows] += K
-        else:
-            d = ((values.to(torch.float64) * scale[..., None]).sum(2) - self.shift[rows][:, None]) * counted[..., None]
-            s1, s2 = d.sum(1), (d * d).sum(1)
-            self.count[rows] += counted.sum(1)
-        self.sum[rows] += s1
-        self.sum_sq[rows] += s2
-
-    def mean_and_variance(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-point estimates (P, 3) and the estimated variance of each (``inf`` below 2 candidates)."""
-        m = self.count.to(torch.float64)[:, None]
-        mean = torch.where(m > 0, self.shift + self.sum / m.clamp_min(1), torch.zeros_like(self.sum))
-        centred = (self.sum_sq - self.sum * self.sum / m.clamp_min(1)).clamp_min(0.0)
-        var = torch.where(m > 1, centred / (m - 1).clamp_min(1) / m.clamp_min(1), torch.full_like(self.sum, float("inf")))
-        return mean, var
-
-
 def gather_irradiance(
     scene: Scene | None,
     positions: torch.Tensor,
@@ -146,121 +73,93 @@ def gather_irradiance(
     seed: int = 0,
     sequence: str = "halton",
     ray_epsilon: float = DEFAULT_RAY_EPSILON,
+    engine: str | None = None,
+    threads: int | None = None,
+    group_size: int = native.DEFAULT_GROUP,
     tile_rays: int = 1 << 20,
 ) -> GatherResult:
-    """Estimate irradiance at P points with ``rays`` candidates each, drawn from a base sampler.
+    """Estimate irradiance at P points from candidates drawn by ``sampler``.
 
-    Candidate i of a point draws ``wi ~ p`` and contributes ``Y_i = L(wi) V(wi) cos / p``
-    (``weight`` of the sample record); candidates outside the BSDF support (``weight == 0``)
-    contribute 0 and are counted but never traced. The estimate ``sum Y_i / rays`` is
-    **unbiased**: every ``Y_i`` has expectation E because each direction is marginally
-    distributed as ``p`` (pseudo-random, or Halton shifted by a uniform random offset per point).
-    Points are processed in tiles of about ``tile_rays`` rays to bound memory; sums are float64.
+    Candidate i of a point draws ``wi ~ p`` and contributes ``Y_i = L(wi) V(wi) cos / p``;
+    candidates outside the BSDF support contribute 0 and are counted but never traced. With an
+    :class:`~torch_affinity.samplers.AffinitySampler` a candidate is kept with probability ``a``
+    (from the rays of earlier rounds) and weighted by ``1 / a``. Budgets:
 
-    An :class:`~torch_affinity.samplers.AffinitySampler`, a per-point budget tensor or
-    ``budget="traced"`` run the round loop of :func:`torch_affinity.adaptive.gather_adaptive`
-    (see there for the unbiasedness of each budget).
+    - ``"candidates"``: ``rays`` candidates per point (an int, or a (P,) int tensor fixed before
+      the gather); ``sum Y / rays`` is **exactly unbiased**.
+    - ``"traced"``: the paper's rule, draw until ``rays`` rays are traced (at most
+      ``max_candidates``), divide by the candidate total T. T is a stopping time: a ratio
+      estimator, consistent but **biased** by O(1/N) (even with constant acceptance a,
+      E[N / T] > a).
+    - ``"predicted"``: targets ``rays`` traced rays and stays **exactly unbiased**. A pilot pass
+      with ``rays`` candidates per point and an independent seed measures each point's
+      acceptance; the main pass then draws a fixed ``ceil(rays / rate)`` candidates per point
+      (at most ``max_candidates``). The pilot's rays are not used in the estimate; its time
+      counts in ``seconds``.
+
+    Sums are float64 per point, shifted by the first value (a constant integrand has exactly zero
+    variance).
 
     Args:
         scene: occluders, or ``None`` for none.
         positions: (P, 3) shading points.
         normals: (P, 3) normals (normalised here).
-        sampler: a base sampler (``sample``/``pdf``, ``dims``, ``rays_per_candidate``).
-        rays: candidates per point (an int, or a (P,) int tensor fixed before the gather);
-            with ``budget="traced"`` the traced rays to reach per point.
-        budget: ``"candidates"`` (exactly unbiased) or ``"traced"`` (the paper's rule: a
-            ratio estimator with O(1/N) bias).
-        max_candidates: cap on candidates per point with ``budget="traced"``.
+        sampler: a base sampler (``sample``/``pdf``, ``dims``, ``rays_per_candidate``) or an
+            :class:`~torch_affinity.samplers.AffinitySampler`.
+        rays: the budget per point (see above).
+        budget: ``"candidates"``, ``"traced"`` or ``"predicted"``.
+        max_candidates: candidate cap per point for ``"traced"`` and ``"predicted"`` (default
+            ``64 * rays``).
         seed: seed of every random number used.
-        sequence: ``"halton"`` or ``"random"``.
+        sequence: ``"halton"`` (indexed by each point's own candidate counter, shifted per point)
+            or ``"random"`` (hashed); results are pure functions of (seed, point, counter).
         ray_epsilon: relative ray-origin offset (see :func:`~torch_affinity.scene.offset_origins`).
-        tile_rays: rays per tile.
+        engine: ``"native"`` (the default) or ``"torch"`` (the tensorized reference). Samplers
+            the native loop cannot run (multi-ray estimators, user-defined samplers or ratings)
+            run on the torch engine by default; asking for ``"native"`` with them is an error.
+        threads: native worker threads (default: the CPU count); results do not depend on it.
+        group_size: points per native group; results do not depend on it.
+        tile_rays: rays per tile of the torch engine.
 
     Returns:
-        A :class:`GatherResult`.
+        A :class:`GatherResult`; ``seconds`` is the wall time of the whole call (compilation and
+        pilot passes included).
 
     Raises:
-        ValueError: bad points (see :func:`check_points`) or ``rays < 1``.
+        ValueError: bad points (see :func:`check_points`), budget, engine or sampler.
     """
-    if budget != "candidates" or isinstance(rays, torch.Tensor) or hasattr(sampler, "rule"):
-        from .adaptive import gather_adaptive
-
-        return gather_adaptive(
-            scene, positions, normals, sampler, rays, budget=budget, max_candidates=max_candidates,
-            seed=seed, sequence=sequence, ray_epsilon=ray_epsilon,
-        )
-    positions, normals = check_points(positions, normals)
-    if rays < 1:
-        raise ValueError(f"rays must be at least 1, got {rays}")
     start_time = time.perf_counter()
-    P, M, S = positions.shape[0], int(rays), sampler.rays_per_candidate
-    seq = make_sequence(sequence, sampler.dims, seed)
-    origins = offset_origins(positions, normals, ray_epsilon)
-    moments = _Moments(P)
-    traced = torch.zeros(P, dtype=torch.int64)
-    tile = max(1, tile_rays // (M * S))
-    for p0 in range(0, P, tile):
-        rows = torch.arange(p0, min(P, p0 + tile))
-        R = len(rows)
-        u = seq.sample(rows, torch.zeros_like(rows), M).reshape(-1, sampler.dims)  # (R*M, dims)
-        rec = sampler.sample(u, normals[rows, None].expand(R, M, 3).reshape(-1, 3))  # R*M*S rays
-        idx, counts = traced_rays(rec.weight, R)
-        o, d = traced_origins(origins[rows], counts), traced_directions(rec.wi, idx)
-        Le, weight = shade(scene, idx, o, d, rec.Le, rec.weight)
-        moments.add(rows, Le.view(R, M, S, 3), weight.view(R, M, S))
-        traced[rows] = counts
-    mean, var = moments.mean_and_variance()
-    return GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time)
-
-
-def traced_rays(weight: torch.Tensor, groups: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
-    """The rays to trace, those of positive weight, and their number in each group.
-
-    Args:
-        weight: (N,) float64 Monte Carlo weights.
-        groups: the rays form this many equal consecutive groups (e.g. one per point).
-
-    Returns:
-        ``(idx, counts)``: (n,) int64 increasing ray indices, (groups,) int64 traced rays per group.
-    """
-    idx = np.flatnonzero(weight.numpy() > 0)
-    bounds = np.searchsorted(idx, np.arange(groups + 1) * (weight.shape[0] // max(groups, 1)))
-    return torch.from_numpy(idx), torch.from_numpy(np.diff(bounds))
-
-
-def traced_origins(origins: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
-    """(n, 3) float32 origins of the traced rays: ``origins`` (R, 3) float32 repeated ``counts`` (R,) times."""
-    return torch.from_numpy(np.repeat(origins.numpy(), counts.numpy(), axis=0))
-
-
-def traced_directions(wi: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """(n, 3) float32 directions ``wi[idx]`` of the traced rays; ``wi`` (N, 3), ``idx`` (n,) int64."""
-    return torch.from_numpy(np.take(wi.numpy(), idx.numpy(), axis=0).astype(np.float32, copy=False))
-
-
-def shade(scene: Scene | None, idx: torch.Tensor, origins: torch.Tensor, directions: torch.Tensor, Le: torch.Tensor, weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Trace rays ``idx`` and fold their visibility into radiance and weight: value = ``L * w``.
-
-    Updates ``Le`` (emitting occluders) or ``weight`` (black ones) in place and returns both:
-    pass tensors the caller owns (a fresh sample record).
-
-    Args:
-        scene: occluders or ``None``.
-        idx: (n,) int64 indices of the traced rays among N.
-        origins: (n, 3) float32 offset origins and directions: (n, 3) unit directions of them.
-        Le: (N, 3) float32 predicted environment radiance; weight: (N,) float64 weights.
-
-    Returns:
-        ``(L, w)``: (N, 3) float32 and (N,) float64; ``w`` is 0 where a black occluder is hit,
-        ``L`` the occluder's radiance where an emitting one is (the inputs when nothing is hit).
-    """
-    if scene is None or idx.numel() == 0:
-        return Le, weight
-    if scene.emissive:
-        hit, Lhit = scene.hit_radiance(origins, directions)
-        hit = np.flatnonzero(hit.numpy())
-        Le[idx[hit]] = Lhit[hit]
+    positions, normals = check_points(positions, normals)
+    if budget not in BUDGETS:
+        raise ValueError(f"unknown budget {budget!r}: expected one of {', '.join(BUDGETS)}")
+    if engine not in (None, *ENGINES):
+        raise ValueError(f"unknown engine {engine!r}: expected 'native' or 'torch'")
+    P = positions.shape[0]
+    goal = torch.as_tensor(rays, dtype=torch.int64).expand(P).clone() if P else torch.zeros(0, dtype=torch.int64)
+    if P and int(goal.min()) < 1:
+        raise ValueError(f"rays must be at least 1 per point, got {int(goal.min())}")
+    cap = torch.full((P,), int(max_candidates), dtype=torch.int64) if max_candidates else 64 * goal
+    options = dict(seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, engine=engine, threads=threads, group_size=group_size, tile_rays=tile_rays)
+    if budget == "predicted":
+        pilot = gather_irradiance(scene, positions, normals, sampler, goal, **{**options, "seed": seed ^ PILOT_SEED})
+        rate = (pilot.traced + 1).to(torch.float64) / (pilot.candidates + 2).to(torch.float64)  # Laplace-smoothed
+        main = torch.ceil(goal.to(torch.float64) / rate).to(torch.int64)
+        main = torch.minimum(torch.maximum(main, goal), torch.full_like(goal, max_candidates or 64 * int(goal.max()))) if P else goal
+        result = gather_irradiance(scene, positions, normals, sampler, main, **options)
+        result.seconds = time.perf_counter() - start_time
+        return result
+    traced_budget = budget == "traced"
+    runs_natively = native.supports(sampler)
+    if engine == "native" and not runs_natively:
+        raise ValueError(f"the native engine cannot run {type(sampler).__name__} (multi-ray, user-defined sampler or rating): use engine='torch'")
+    if engine != "torch" and runs_natively:
+        origins = offset_origins(positions, normals, ray_epsilon)
+        sums = native.run(scene, normals, origins, sampler, goal, cap, traced_budget=traced_budget, seed=seed, sequence=sequence, threads=threads, group_size=group_size)
+        mean, var = Moments.from_sums(sums.count, sums.shift, sums.sum1, sums.sum2).mean_and_variance()
+        return GatherResult(mean, var, torch.from_numpy(sums.traced), torch.from_numpy(sums.count), time.perf_counter() - start_time)
+    if isinstance(sampler, AffinitySampler) or traced_budget or isinstance(rays, torch.Tensor):
+        result = gather_rounds(scene, positions, normals, sampler, goal, budget=budget, max_candidates=max_candidates, seed=seed, sequence=sequence, ray_epsilon=ray_epsilon)
     else:
-        occluded = np.flatnonzero(scene.occluded(origins, directions).numpy())
-        weight[idx[occluded]] = 0.0
-    return Le, weight
+        result = gather_tiles(scene, positions, normals, sampler, int(rays), seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, tile_rays=tile_rays)
+    result.seconds = time.perf_counter() - start_time
+    return result

@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import torch
 
-from .kernels import kernel
-
 PRIMES = (2, 3, 5, 7, 11, 13, 17, 19)
+ROULETTE_STREAM = 7
+"""Stream of the affinity sampler's roulette uniforms: independent of every direction dimension
+(``docs/design.md``, "Estimators")."""
 _MASK32 = 0xFFFFFFFF
 
 
@@ -30,7 +31,6 @@ def hash32(x: torch.Tensor) -> torch.Tensor:
     return x ^ (x >> 16)
 
 
-@kernel
 def _hash_to_unit(point_hash: torch.Tensor, counter: torch.Tensor) -> torch.Tensor:
     """``hash32(point_hash + counter * c) / 2^32`` (broadcast), float64 in [0, 1)."""
     return hash32(point_hash + counter * 0x27D4EB2F).to(torch.float64) * 2.0**-32
@@ -48,7 +48,7 @@ def hash_uniform(seed: int, stream: int, point: torch.Tensor, counter: torch.Ten
     """
     key = hash32(torch.as_tensor((seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D) & _MASK32))
     point_hash = hash32(point ^ key)
-    return _hash_to_unit(torch.broadcast_shapes(point.shape, counter.shape).numel(), point_hash, counter)
+    return _hash_to_unit(point_hash, counter)
 
 
 def radical_inverse(index: torch.Tensor, base: int) -> torch.Tensor:

@@ -25,15 +25,11 @@ from ..samplers.cosine import CosineSampler
 from ..samplers.environment import EnvironmentSampler
 from ..samplers.mixture import MixtureSampler
 from ..scene import Scene
-from ..sequences import hash32
+from ..sequences import ROULETTE_STREAM, hash32
 from . import kernels as K
 
 DEFAULT_GROUP = 128
 """Points per group: their maps stay in cache, and one Embree call per round covers them all."""
-
-ROULETTE_STREAM = 7
-"""As in the torch round loop: the roulette's :class:`~torch_affinity.sequences.RandomSequence`
-stream (hashed as stream 8)."""
 
 _MASK32 = 0xFFFFFFFF
 
@@ -198,10 +194,12 @@ def run(
         return sums
 
     env = base.env
-    tables = env._tables
-    marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf = (np.ascontiguousarray(t.numpy()) for t in tables[:6])
-    shape = np.array(tables[6], np.int64)
-    R = np.ascontiguousarray(env._to_world.numpy(), np.float64)
+    dist = env.distribution
+    marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf = (
+        np.ascontiguousarray(t.numpy()) for t in (dist.marginal, dist.marginal_guide, dist.conditional, dist.conditional_guide, env.cos_edges, env.pixel_pdf)
+    )
+    shape = np.array(dist.shape(), np.int64)
+    R = np.ascontiguousarray(env.to_world.numpy(), np.float64)
     rgb = np.ascontiguousarray(env.env._flat_rgb.numpy(), np.float32)
     seq_kind = {"halton": K.HALTON, "random": K.RANDOM}[sequence]
     stream = 0 if seq_kind == K.HALTON else 1

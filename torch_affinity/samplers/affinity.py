@@ -40,7 +40,6 @@ import torch
 
 from ..affinity_map import MIN_AFFINITY, AffinityMap, cleared_map
 from ..envmap import luminance
-from ..kernels import kernel
 from ..warp import TWO_PI
 
 Rating = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -82,7 +81,6 @@ class PaperRule:
         """The paper's rule keeps no per-point statistics."""
 
 
-@kernel
 def _efficient_acceptance(
     wi: torch.Tensor,
     slot: torch.Tensor,
@@ -170,7 +168,7 @@ class EfficiencyRule:
         scale = torch.where(var > 0, (self.cost / var.clamp_min(1e-300)).sqrt(), torch.zeros_like(var))
         m = self.map
         return _efficient_acceptance(
-            wi.shape[0], wi, slots.to(torch.int32), m.epoch, m.current, m.sum_rw, m.sum_w,
+            wi, slots.to(torch.int32), m.epoch, m.current, m.sum_rw, m.sum_w,
             self.prior * m2, scale, m.extra[0], 1.0 / self.m2_predicted.clamp_min(1e-300),
             self.floor, self.prior, self.height,
         )

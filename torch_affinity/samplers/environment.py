@@ -7,8 +7,8 @@ import math
 import torch
 
 from ..envmap import EnvironmentMap, luminance
-from ..kernels import fit_guide, invert_cdf, kernel
 from ..warp import TWO_PI
+from .distribution import Distribution2D
 from .record import DirectionSample
 
 
@@ -17,52 +17,28 @@ INSIDE = 1.0 - 2.0**-32
 Moves at most 2^-32 of a pixel's probability by less than its width: no measurable bias."""
 
 
-def cdf_rows(mass: torch.Tensor) -> torch.Tensor:
-    """CDFs (C, B + 1) float64 of non-negative masses (C, B), one per row (rows of zero mass uniform).
-
-    Every entry after a row's last positive bin is exactly 1, so rounding in the cumulative sum
-    can never leave a trailing bin of zero mass with a positive width.
-    """
-    B = mass.shape[1]
-    filled = torch.where(mass.sum(1, keepdim=True) > 0, mass, torch.ones_like(mass))
-    cdf = torch.cat((torch.zeros(mass.shape[0], 1, dtype=torch.float64), torch.cumsum(filled, 1) / filled.sum(1, keepdim=True)), 1)
-    last = torch.where(filled > 0, torch.arange(1, B + 1), torch.zeros(B, dtype=torch.int64)).amax(1, keepdim=True)
-    return torch.where(torch.arange(B + 1) >= last, torch.ones_like(cdf), cdf)
-
-
-@kernel
-def _choose_pixels(
-    u: torch.Tensor,
-    marginal: torch.Tensor,
-    marginal_guide: torch.Tensor,
-    conditional: torch.Tensor,
-    conditional_guide: torch.Tensor,
-    cos_edges: torch.Tensor,
-    pixel_pdf: torch.Tensor,
-    shape: tuple[int, int, int, int, int, int],
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def _choose_pixels(u: torch.Tensor, dist: Distribution2D, cos_edges: torch.Tensor, pixel_pdf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Invert the marginal and the chosen row's conditional CDF; place the point in the pixel.
 
     Args:
         u: (N, 2) float64 in [0, 1).
-        marginal: (H + 1,) float64 CDF over rows; conditional: (H * (W + 1),) float64 CDFs
-            of the rows end to end; *_guide: their int32 guide tables (G_m + 1, H * (G_c + 1)).
-        cos_edges: (H + 1,) float64 cos(theta) of the row edges; pixel_pdf: (H * W,) float64.
-        shape: ``(H, W, G_m, G_c, marginal steps, conditional steps)``.
+        dist: the pixel distribution; cos_edges: (H + 1,) float64 cos(theta) of the row edges;
+            pixel_pdf: (H * W,) float64 solid-angle pdf per pixel.
 
     Returns:
         ``(cos_theta, phi, pixel, pdf)``: (N,) float64 map-frame angles (uniform in solid angle
         inside the pixel), (N,) int32 flat pixel index, (N,) float64 solid-angle pdf.
     """
-    H, W, Gm, Gc, steps_m, steps_c = shape
+    H, W = dist.rows, dist.cols
     u0, u1 = u[:, 0], u[:, 1]
-    row = invert_cdf(marginal, marginal_guide, u0, 0, H, Gm, steps_m)
+    marginal, conditional = dist.marginal, dist.conditional
+    row = dist.row(u0)
     c0, c1 = marginal[row], marginal[row + 1]
     # The bottom row may reach the pole: no row lies beyond it.
     f0 = ((u0 - c0) / (c1 - c0).clamp_min(1e-300)).clamp(0.0, 1.0).clamp(max=torch.where(row == H - 1, 1.0, INSIDE))
     e0 = cos_edges[row]
     cos_t = e0 + f0 * (cos_edges[row + 1] - e0)
-    col = invert_cdf(conditional, conditional_guide, u1, row, W, Gc, steps_c)
+    col = dist.col(u1, row)
     d0 = conditional[row * (W + 1) + col]
     d1 = conditional[row * (W + 1) + col + 1]
     f1 = ((u1 - d0) / (d1 - d0).clamp_min(1e-300)).clamp(0.0, INSIDE)
@@ -70,9 +46,8 @@ def _choose_pixels(
     return cos_t, (col + f1) * (TWO_PI / W), pixel, pixel_pdf[pixel]
 
 
-@kernel
 def _directions(cos_t: torch.Tensor, phi: torch.Tensor, pdf: torch.Tensor, n: torch.Tensor, to_world: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """World directions and cosine weights (elementwise: a separate kernel, so it vectorizes).
+    """World directions and cosine weights.
 
     Args:
         cos_t, phi: (N,) float64 map-frame angles; pdf: (N,) float64 solid-angle pdf.
@@ -124,25 +99,10 @@ class EnvironmentSampler:
         self.cos_edges[0], self.cos_edges[-1] = 1.0, -1.0
         omega_row = (self.cos_edges[:-1] - self.cos_edges[1:]) * (TWO_PI / W)  # (H,)
         lum = luminance(env.radiance.to(torch.float64))  # (H, W)
-        mass = lum * omega_row[:, None]  # (H, W)
-        row_mass = mass.sum(1)  # (H,)
-        self.total = float(row_mass.sum())  # integral of luminance over the sphere
+        self.distribution = Distribution2D.from_mass(lum * omega_row[:, None])  # pixel mass: lum x solid angle
+        self.total = self.distribution.total  # integral of luminance over the sphere
         self.pixel_pdf = (lum / self.total).reshape(-1) if self.total > 0 else torch.zeros(H * W, dtype=torch.float64)
-        self.marginal = cdf_rows(row_mass[None])[0]  # (H + 1,); uniform for a black map
-        cond = cdf_rows(mass)  # one conditional CDF per row (H, W + 1)
-        self.conditional = cond  # (H, W + 1)
-        m_guide, Gm, steps_m = fit_guide(self.marginal[None])
-        c_guide, Gc, steps_c = fit_guide(cond)
-        self._tables = (
-            self.marginal,
-            m_guide.reshape(-1),
-            cond.reshape(-1),
-            c_guide.reshape(-1),
-            self.cos_edges,
-            self.pixel_pdf,
-            (H, W, Gm, Gc, steps_m, steps_c),
-        )
-        self._to_world = env.to_world.reshape(-1).contiguous()
+        self.to_world = env.to_world.reshape(-1).contiguous()  # (9,) row-major
         self._rgb_channels = env._flat_rgb.T.contiguous()  # (3, H*W): Le is gathered channel-major
 
     def sample(self, u: torch.Tensor, n: torch.Tensor) -> DirectionSample:
@@ -162,9 +122,8 @@ class EnvironmentSampler:
         """
         u = u.to(torch.float64).contiguous()
         n = n.to(torch.float64).contiguous()
-        N = u.shape[0]
-        cos_t, phi, pixel, pdf = _choose_pixels(N, u, *self._tables)
-        wi, weight = _directions(N, cos_t, phi, pdf, n, self._to_world)
+        cos_t, phi, pixel, pdf = _choose_pixels(u, self.distribution, self.cos_edges, self.pixel_pdf)
+        wi, weight = _directions(cos_t, phi, pdf, n, self.to_world)
         return DirectionSample(wi, pdf, weight, self._rgb_channels.index_select(1, pixel).T)
 
     def pdf(self, wi: torch.Tensor, n: torch.Tensor | None = None) -> torch.Tensor:

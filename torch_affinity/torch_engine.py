@@ -1,19 +1,15 @@
-"""The round loop of adaptive gathering: candidates in rounds, Russian roulette, feedback.
+"""The torch engine: the tensorized reference implementation of both loops.
 
-Per tile of points and per round, every active point draws ``round_size`` candidates from the base
-sampler; all candidates of a round use the acceptance as it was before the round; the round's
-traced rays then update the rule's state. Budgets:
+- :func:`gather_tiles`: base samplers under a fixed candidate budget, all candidates of a tile
+  of points at once (also the only loop of multi-ray estimators such as
+  :class:`~torch_affinity.samplers.PowerMISSampler`).
+- :func:`gather_rounds`: the round loop of adaptive gathering. Per tile of points and per
+  round, every active point draws ``round_size`` candidates from the base sampler; all
+  candidates of a round use the acceptance as it was before the round; the round's traced
+  rays then update the rule's state.
 
-- ``"candidates"``: M candidates per point (an int, or a (P,) tensor fixed before the gather).
-  ``sum Y / M`` is exactly unbiased.
-- ``"traced"``: the paper's rule, draw until N rays are traced (at most ``max_candidates``),
-  divide by the candidate total T. T is a stopping time: a ratio estimator, consistent but biased
-  by O(1/N) (even with constant acceptance a, E[N / T] > a).
-- ``"predicted"``: targets N traced rays and stays exactly unbiased. A pilot pass with N
-  candidates per point and an independent seed measures each point's acceptance; the main pass
-  then draws a fixed ``M_p = ceil(N / rate_p)`` candidates per point (at most ``max_candidates``).
-  ``M_p`` depends only on the pilot's numbers, which are independent of the main pass's, so
-  ``E[sum Y / M_p | M_p] = E``. The pilot's rays are not used in the estimate; its time counts.
+Every operation is a whole-tensor pass; the native engine (:mod:`torch_affinity.native`) runs
+the same arithmetic as fused loops and is checked against this one.
 """
 
 from __future__ import annotations
@@ -23,18 +19,50 @@ import time
 import torch
 
 from .envmap import luminance
-from .gather import GatherResult, _Moments, check_points, shade, traced_directions, traced_origins, traced_rays
+from .estimator import GatherResult, Moments, shade, traced_directions, traced_origins, traced_rays
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
-from .sequences import RandomSequence, make_sequence
-
-PILOT_SEED = 0x5BD1E995
-"""Mixed into the seed of the pilot pass of the ``"predicted"`` budget."""
-
-ROULETTE_STREAM = 7
-"""Stream of the roulette uniforms: independent of every direction dimension (DESIGN.md 4)."""
+from .sequences import ROULETTE_STREAM, RandomSequence, make_sequence
 
 
-def gather_adaptive(
+def gather_tiles(
+    scene: Scene | None,
+    positions: torch.Tensor,
+    normals: torch.Tensor,
+    sampler,
+    rays: int,
+    *,
+    seed: int = 0,
+    sequence: str = "halton",
+    ray_epsilon: float = DEFAULT_RAY_EPSILON,
+    tile_rays: int = 1 << 20,
+) -> GatherResult:
+    """All ``rays`` candidates of every point at once, in tiles of about ``tile_rays`` rays: the
+    loop of base samplers under a fixed candidate budget (any ``rays_per_candidate``).
+
+    Args and result as in :func:`~torch_affinity.gather_irradiance`.
+    """
+    start_time = time.perf_counter()
+    P, M, S = positions.shape[0], int(rays), sampler.rays_per_candidate
+    seq = make_sequence(sequence, sampler.dims, seed)
+    origins = offset_origins(positions, normals, ray_epsilon)
+    moments = Moments(P)
+    traced = torch.zeros(P, dtype=torch.int64)
+    tile = max(1, tile_rays // (M * S))
+    for p0 in range(0, P, tile):
+        rows = torch.arange(p0, min(P, p0 + tile))
+        R = len(rows)
+        u = seq.sample(rows, torch.zeros_like(rows), M).reshape(-1, sampler.dims)  # (R*M, dims)
+        rec = sampler.sample(u, normals[rows, None].expand(R, M, 3).reshape(-1, 3))  # R*M*S rays
+        idx, counts = traced_rays(rec.weight, R)
+        o, d = traced_origins(origins[rows], counts), traced_directions(rec.wi, idx)
+        Le, weight = shade(scene, idx, o, d, rec.Le, rec.weight)
+        moments.add(rows, Le.view(R, M, S, 3), weight.view(R, M, S))
+        traced[rows] = counts
+    mean, var = moments.mean_and_variance()
+    return GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time)
+
+
+def gather_rounds(
     scene: Scene | None,
     positions: torch.Tensor,
     normals: torch.Tensor,
@@ -48,7 +76,8 @@ def gather_adaptive(
     ray_epsilon: float = DEFAULT_RAY_EPSILON,
     tile_points: int | None = None,
 ) -> GatherResult:
-    """Gather with an :class:`~torch_affinity.samplers.AffinitySampler` (or a base sampler, a = 1).
+    """The round loop: gather with an :class:`~torch_affinity.samplers.AffinitySampler` (or a
+    base sampler, a = 1) in rounds of the sampler's ``round_size`` candidates per point.
 
     Args:
         scene: occluders or ``None``.
@@ -56,10 +85,9 @@ def gather_adaptive(
         sampler: an ``AffinitySampler`` or a base sampler with one ray per candidate.
         rays: ``"candidates"``: candidates per point, an int or a (P,) int tensor;
             ``"traced"``: the traced rays per point to reach.
-        budget: ``"candidates"`` (exactly unbiased), ``"traced"`` (ratio estimator, O(1/N) bias)
-            or ``"predicted"`` (targets a traced count, exactly unbiased); see the module docstring.
-        max_candidates: cap on candidates per point for ``"traced"`` and ``"predicted"``
-            (default ``64 * rays``).
+        budget: ``"candidates"`` (exactly unbiased) or ``"traced"`` (ratio estimator, O(1/N)
+            bias); see :func:`~torch_affinity.gather_irradiance`.
+        max_candidates: cap on candidates per point for ``"traced"`` (default ``64 * rays``).
         seed, sequence, ray_epsilon: as in :func:`~torch_affinity.gather_irradiance`.
         tile_points: points whose maps are held at once (default: about 2^16 candidates a round).
 
@@ -69,20 +97,9 @@ def gather_adaptive(
     Raises:
         ValueError: bad points, budget or sampler.
     """
-    positions, normals = check_points(positions, normals)
     P = positions.shape[0]
-    if budget == "predicted":
-        start_time = time.perf_counter()
-        goal = torch.as_tensor(rays, dtype=torch.int64)
-        pilot = gather_adaptive(scene, positions, normals, sampler, rays, seed=seed ^ PILOT_SEED, sequence=sequence, ray_epsilon=ray_epsilon, tile_points=tile_points)
-        rate = (pilot.traced + 1).to(torch.float64) / (pilot.candidates + 2).to(torch.float64)  # Laplace-smoothed
-        cap = max_candidates or 64 * int(goal.max()) if P else 1
-        budget_p = torch.ceil(goal.to(torch.float64) / rate).to(torch.int64).clamp_(min=goal, max=cap) if P else goal
-        result = gather_adaptive(scene, positions, normals, sampler, budget_p, seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, tile_points=tile_points)
-        result.seconds = time.perf_counter() - start_time
-        return result
     if budget not in ("candidates", "traced"):
-        raise ValueError(f"unknown budget {budget!r}: expected 'candidates', 'traced' or 'predicted'")
+        raise ValueError(f"unknown budget {budget!r}: expected 'candidates' or 'traced'")
     target = torch.as_tensor(rays, dtype=torch.int64).expand(P).clone() if P else torch.zeros(0, dtype=torch.int64)
     if P and int(target.min()) < 1:
         raise ValueError(f"rays must be at least 1 per point, got {int(target.min())}")
@@ -96,7 +113,7 @@ def gather_adaptive(
     directions = make_sequence(sequence, sampler.dims, seed)
     roulette = RandomSequence(1, seed, ROULETTE_STREAM)
     origins = offset_origins(positions, normals, ray_epsilon)
-    moments = _Moments(P)
+    moments = Moments(P)
     traced = torch.zeros(P, dtype=torch.int64)
     j = torch.arange(K)
     for p0 in range(0, P, tile_points):

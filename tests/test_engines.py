@@ -1,0 +1,186 @@
+"""The native engine against the torch reference: same decisions, same estimates.
+
+Both engines draw the same numbers (pure functions of seed, point and counter) and repeat the
+same arithmetic, so every point must get the same traced and candidate counts and estimates
+equal to 1e-9 relative (the only difference is the order of float64 sums). Decisions could
+differ only where a roulette uniform or a cosine lands within one rounding of its threshold
+(probability ~1e-16 per candidate): none does on these seeds. Results must not depend on the
+native group size or thread count at all.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+import torch_affinity as ta
+from torch_affinity import scenes
+from torch_affinity.native import engine as native
+
+RTOL = 1e-9
+
+
+def samplers(env: ta.EnvironmentMap) -> dict:
+    env_s, cos_s = ta.EnvironmentSampler(env), ta.CosineSampler(env)
+    return {
+        "env": lambda: ta.EnvironmentSampler(env),
+        "cosine": lambda: ta.CosineSampler(env),
+        "mis": lambda: ta.MixtureSampler(env_s, cos_s, 0.5),
+        "efficient(env)": lambda: ta.AffinitySampler(ta.EnvironmentSampler(env)),
+        "efficient(mis)": lambda: ta.AffinitySampler(ta.MixtureSampler(env_s, cos_s, 0.3)),
+        "efficient(cosine)": lambda: ta.AffinitySampler(ta.CosineSampler(env), prior=1.0, floor=0.02),  # rarely rejects
+        "paper(cosine)": lambda: ta.AffinitySampler(ta.CosineSampler(env), rule="paper", tol=2.0),
+        "paper(env)": lambda: ta.AffinitySampler(ta.EnvironmentSampler(env), rule="paper"),
+        "paper(mis)": lambda: ta.AffinitySampler(ta.MixtureSampler(env_s, cos_s), rule="paper", tol=4.0, round_size=8),
+    }
+
+
+def assert_same(a: ta.GatherResult, b: ta.GatherResult) -> None:
+    assert torch.equal(a.candidates, b.candidates)
+    assert torch.equal(a.traced, b.traced)
+    torch.testing.assert_close(a.irradiance, b.irradiance, rtol=RTOL, atol=0)
+    finite = torch.isfinite(b.variance)
+    assert torch.equal(finite, torch.isfinite(a.variance))
+    # Variances come from sums of squares minus a square: compare at the scale of the sums.
+    scale = (b.irradiance.abs() ** 2 + b.variance.where(finite, 0.0)).clamp_min(1e-300)
+    assert bool((((a.variance - b.variance).where(finite, 0.0).abs() / scale) < RTOL).all())
+    assert not torch.isnan(a.irradiance).any() and not torch.isnan(a.variance).any()
+
+
+@pytest.fixture(scope="module")
+def room() -> scenes.BuiltinScene:
+    return scenes.window_room(points_per_side=10)
+
+
+@pytest.fixture(scope="module")
+def shadow() -> scenes.BuiltinScene:
+    return scenes.sphere_shadow(points_per_side=10)
+
+
+@pytest.mark.parametrize("name", list(samplers(ta.EnvironmentMap.constant(1.0))))
+@pytest.mark.parametrize("sequence", ["halton", "random"])
+@pytest.mark.parametrize("budget", ["candidates", "traced"])
+def test_native_equals_torch(room, shadow, name: str, sequence: str, budget: str) -> None:
+    traced = traced_base = 0
+    for built in (room, shadow):
+        scene = built.scene()
+        make = samplers(built.env)[name]
+        kw = dict(seed=11, sequence=sequence, budget=budget)
+        a = ta.gather_irradiance(scene, built.positions, built.normals, make(), 48, engine="native", **kw)
+        b = ta.gather_irradiance(scene, built.positions, built.normals, make(), 48, engine="torch", **kw)
+        assert_same(a, b)
+        if name.startswith(("efficient(env", "efficient(mis", "paper")) and budget == "candidates":
+            traced += int(a.traced.sum())
+            traced_base += int(ta.gather_irradiance(scene, built.positions, built.normals, make().base, 48, **kw).traced.sum())
+    if traced_base:
+        assert traced < traced_base  # the roulette really rejected
+
+
+def test_emitting_occluders_and_rotated_maps_agree() -> None:
+    """Closest-hit queries (an emitting mesh) and a rotated map take other code paths."""
+    env = ta.EnvironmentMap(scenes.sky_map(16), ta.rotation_to_world("y", 30.0))
+    lamp = trimesh.creation.box(extents=(1.0, 1.0, 0.1))
+    lamp.apply_translation((0.0, 0.0, 2.0))
+    scene = ta.Scene.from_trimesh([lamp], radiance=np.array([[5.0, 4.0, 3.0]]))
+    g = torch.Generator().manual_seed(3)
+    pos = torch.rand(50, 3, generator=g) - 0.5
+    pos[:, 2] = 0.0
+    nrm = torch.nn.functional.normalize(torch.randn(50, 3, generator=g), dim=1)
+    for make in samplers(env).values():
+        assert_same(
+            ta.gather_irradiance(scene, pos, nrm, make(), 40, seed=2, engine="native"),
+            ta.gather_irradiance(scene, pos, nrm, make(), 40, seed=2, engine="torch"),
+        )
+
+
+@pytest.mark.parametrize("threads,group", [(1, 1), (1, 7), (2, 3), (2, 128), (3, 1000)])
+def test_independent_of_threads_and_groups(room, threads: int, group: int) -> None:
+    scene = room.scene()
+    make = samplers(room.env)["efficient(mis)"]
+    ref = ta.gather_irradiance(scene, room.positions, room.normals, make(), 64, seed=4)
+    got = ta.gather_irradiance(scene, room.positions, room.normals, make(), 64, seed=4, threads=threads, group_size=group)
+    assert torch.equal(ref.irradiance, got.irradiance) and torch.equal(ref.variance, got.variance)
+    assert torch.equal(ref.traced, got.traced) and torch.equal(ref.candidates, got.candidates)
+
+
+def test_per_point_budgets_and_predicted(room) -> None:
+    scene = room.scene()
+    budgets = torch.arange(len(room.positions)) % 37 + 1
+    for budget, rays in (("candidates", budgets), ("predicted", 24)):
+        for make in (samplers(room.env)["efficient(env)"], samplers(room.env)["env"]):
+            a = ta.gather_irradiance(scene, room.positions, room.normals, make(), rays, budget=budget, seed=8)
+            b = ta.gather_irradiance(scene, room.positions, room.normals, make(), rays, budget=budget, seed=8, engine="torch")
+            assert_same(a, b)
+    assert torch.equal(a.candidates, a.candidates.clamp_min(24))
+
+
+EXTREMES = {
+    "tol 0": dict(rule="paper", tol=0.0),
+    "tol 1e12": dict(rule="paper", tol=1e12),
+    "resolution 1": dict(rule="paper", resolution=1, levels=1),
+    "efficient resolution 1": dict(resolution=1),
+    "round 1": dict(round_size=1),
+    "round 10x budget": dict(round_size=320),
+}
+
+
+@pytest.mark.parametrize("name", list(EXTREMES))
+def test_extremes_agree(shadow, name: str) -> None:
+    scene = shadow.scene()
+    make = lambda: ta.AffinitySampler(ta.EnvironmentSampler(shadow.env), **EXTREMES[name])  # noqa: E731
+    assert_same(
+        ta.gather_irradiance(scene, shadow.positions, shadow.normals, make(), 32, seed=1),
+        ta.gather_irradiance(scene, shadow.positions, shadow.normals, make(), 32, seed=1, engine="torch"),
+    )
+
+
+def test_one_pixel_sun_grazing_normals_and_tiny_batches() -> None:
+    built = scenes.one_pixel_sun(points_per_side=4)
+    scene = built.scene()
+    tilt = 1e-7
+    grazing = torch.tensor([[math.sqrt(1 - tilt**2), 0.0, tilt], [0.0, -1.0, 1e-12], [0.0, 0.0, -1.0]])
+    cases = [
+        (built.positions, built.normals),
+        (torch.zeros(3, 3), grazing),
+        (built.positions[:1], built.normals[:1]),
+        (built.positions[:0], built.normals[:0]),
+    ]
+    for pos, nrm in cases:
+        for make in samplers(built.env).values():
+            for rays in (1, 17):
+                a = ta.gather_irradiance(scene, pos, nrm, make(), rays, seed=5)
+                b = ta.gather_irradiance(scene, pos, nrm, make(), rays, seed=5, engine="torch")
+                assert_same(a, b)
+
+
+def test_closed_box_is_exactly_dark() -> None:
+    box = trimesh.creation.box(extents=(4.0, 4.0, 4.0))
+    box.invert()  # normals inwards: rays from inside hit it either way
+    scene = ta.Scene.from_trimesh([box])
+    env = ta.EnvironmentMap(scenes.sky_map(16))
+    pos = torch.zeros(8, 3)
+    nrm = torch.nn.functional.normalize(torch.randn(8, 3, generator=torch.Generator().manual_seed(0)), dim=1)
+    for make in samplers(env).values():
+        r = ta.gather_irradiance(scene, pos, nrm, make(), 64, seed=0)
+        assert torch.equal(r.irradiance, torch.zeros_like(r.irradiance))
+        assert torch.equal(r.variance, torch.zeros_like(r.variance))
+
+
+def test_engine_choice() -> None:
+    env = ta.EnvironmentMap.constant(1.0)
+    pos, nrm = torch.zeros(2, 3), torch.tensor([[0.0, 0.0, 1.0]] * 2)
+    power = ta.PowerMISSampler(ta.EnvironmentSampler(env), ta.CosineSampler(env))
+    assert not native.supports(power)
+    r = ta.gather_irradiance(None, pos, nrm, power, 8)  # runs on the torch engine by default
+    assert torch.equal(r.candidates, torch.full((2,), 8))
+    with pytest.raises(ValueError, match="native engine cannot run PowerMISSampler"):
+        ta.gather_irradiance(None, pos, nrm, power, 8, engine="native")
+    with pytest.raises(ValueError, match="unknown engine"):
+        ta.gather_irradiance(None, pos, nrm, ta.CosineSampler(env), 8, engine="gpu")
+    custom = ta.AffinitySampler(ta.EnvironmentSampler(env), rule="paper", rating=lambda L, Le: torch.ones(L.shape[0], dtype=torch.float64))
+    assert not native.supports(custom)
+    assert native.supports(ta.AffinitySampler(ta.MixtureSampler(ta.EnvironmentSampler(env), ta.CosineSampler(env))))
