@@ -5,7 +5,15 @@ Storage is batched over ``slots`` (the shading points of a tile) in flat tensors
 ``sum(r w)`` and ``sum(w)`` and an int32 epoch per pixel. A pixel whose epoch differs from its
 slot's current epoch is *empty*; :meth:`AffinityMap.clear` starts a new batch for some slots with
 one increment each, no memset. Levels are finest first, heights ``height, height/2, ...``
-(at least 1), widths twice the heights, in the world frame of DESIGN.md section 1.
+(at least 1), widths twice the heights.
+
+Cells. A map built for an environment map (``env``) is laid over that map's own frame: the
+cell of a direction at a level of height h is its lat-long cell there. Where the level's cells
+are unions of whole pixels (h divides H and 2h divides W) the cell comes from the environment
+pixel (i, j) the direction falls in, ``(i h // H, j 2h // W)``: integer arithmetic, no
+trigonometry, for candidates whose pixel the sampler already knows; finer levels use the
+direction's angles. Without ``env`` the cells are the world-frame lat-long cells of the
+direction (``docs/design.md``, "The affinity map").
 """
 
 from __future__ import annotations
@@ -14,6 +22,7 @@ import math
 
 import torch
 
+from .envmap import EnvironmentMap
 from .warp import TWO_PI, direction_to_spherical
 
 MIN_AFFINITY = 1e-6
@@ -40,12 +49,17 @@ class AffinityMap:
         prior: weight of the average of 1 that every cleared pixel starts with.
         extra_channels: further float64 sums per pixel (``extra``, (C, pixels)), cleared and
             updated with the two others (an acceptance rule's own statistics).
+        env: the environment map whose frame (and pixels) the cells are laid over, or ``None``
+            for world-frame lat-long cells.
 
     Raises:
         ValueError: negative or non-finite ``tol``/``prior``, or bad sizes.
     """
 
-    def __init__(self, n_slots: int, height: int = 16, levels: int = 5, tol: float = 1.0, prior: float = 1.0, extra_channels: int = 0) -> None:
+    def __init__(
+        self, n_slots: int, height: int = 16, levels: int = 5, tol: float = 1.0, prior: float = 1.0, extra_channels: int = 0,
+        env: EnvironmentMap | None = None,
+    ) -> None:
         if not (math.isfinite(tol) and tol >= 0):
             raise ValueError(f"tol must be finite and >= 0, got {tol}")
         if not (math.isfinite(prior) and prior >= 0):
@@ -63,6 +77,9 @@ class AffinityMap:
         self.extra = torch.zeros(extra_channels, size, dtype=torch.float64)
         self.epoch = torch.zeros(size, dtype=torch.int32)
         self.current = torch.ones(self.n_slots, dtype=torch.int32)  # every pixel starts empty
+        self.env = env
+        if env is not None:
+            self.row_cells, self.col_cells, self.nested = cell_tables(self.heights, (env.height, env.width))
 
     def clear(self, slots: torch.Tensor | None = None) -> None:
         """Empty the maps of ``slots`` (default all) for a new batch: one epoch increment each."""
@@ -71,19 +88,30 @@ class AffinityMap:
         else:
             self.current[slots] += 1
 
-    def pixels(self, slots: torch.Tensor, wi: torch.Tensor) -> torch.Tensor:
-        """Flat pixel indices (levels, N) int64 of directions ``wi`` (N, 3) in maps ``slots`` (N,)."""
-        theta, phi = direction_to_spherical(wi)
+    def pixels(self, slots: torch.Tensor, wi: torch.Tensor, env_pixel: torch.Tensor | None = None) -> torch.Tensor:
+        """Flat pixel indices (levels, N) int64 in maps ``slots`` (N,) of directions ``wi`` (N, 3),
+        which fall in environment pixels ``env_pixel`` (N,) int64 (if known; see the module
+        docstring)."""
         base = slots.to(torch.int64) * self.pixels_per_slot
         out = []
-        for h, off in zip(self.heights, self.offsets):
-            row = (theta * (h / math.pi)).long().clamp_(0, h - 1)
-            col = (phi * (2 * h / TWO_PI)).long().clamp_(0, 2 * h - 1)
-            out.append(base + off + row * (2 * h) + col)
+        angles = None
+        for k, (h, off) in enumerate(zip(self.heights, self.offsets)):
+            if self.env is not None and env_pixel is not None and self.nested[k]:
+                W = self.env.width
+                cell = self.row_cells[k][env_pixel // W] * (2 * h) + self.col_cells[k][env_pixel % W]
+            else:
+                if angles is None:
+                    angles = direction_to_spherical(wi if self.env is None else self.env.to_map(wi))
+                theta, phi = angles
+                row = (theta * (h / math.pi)).long().clamp_(0, h - 1)
+                col = (phi * (2 * h / TWO_PI)).long().clamp_(0, 2 * h - 1)
+                cell = row * (2 * h) + col
+            out.append(base + off + cell)
         return torch.stack(out)
 
     def affinity(self, slots: torch.Tensor, wi: torch.Tensor, pixels: torch.Tensor | None = None) -> torch.Tensor:
-        """The paper's acceptance probability (N,) float64 at ``wi`` (N, 3) for maps ``slots`` (N,).
+        """The paper's acceptance probability (N,) float64 at ``wi`` (N, 3) (or at ``pixels``
+        (levels, N) from :meth:`pixels`) for maps ``slots`` (N,).
 
         Finest level first, the first non-empty pixel gives ``a_t = (sum(r w) + prior) /
         (sum(w) + prior)`` clamped to 1, rescaled to ``a_min + a_t (1 - a_min)``; 1 where every
@@ -91,8 +119,8 @@ class AffinityMap:
         """
         pix = self.pixels(slots, wi) if pixels is None else pixels
         current = self.current[slots]
-        a = torch.ones(wi.shape[0], dtype=torch.float64)
-        found = torch.zeros(wi.shape[0], dtype=torch.bool)
+        a = torch.ones(slots.shape[0], dtype=torch.float64)
+        found = torch.zeros(slots.shape[0], dtype=torch.bool)
         for level in range(len(self.heights)):
             p = pix[level]
             here = (self.epoch[p] == current) & ~found
@@ -109,12 +137,12 @@ class AffinityMap:
         """Add ``r w`` and ``w`` to the pixel of ``wi`` at every level (one ``index_add_`` each channel).
 
         Args:
-            slots: (N,) maps; wi: (N, 3) directions of traced rays; r: (N,) non-negative
+            slots: (N,) maps; wi: (N, 3) directions of traced rays (unused with ``pixels``); r: (N,) non-negative
                 ratings (may exceed 1); w: (N,) weights, ``1 / a`` of each ray's acceptance.
             pixels: (levels, N) indices from :meth:`pixels`, if already known.
             extra: (extra_channels, N) float64 values added to the extra channels.
         """
-        if wi.shape[0] == 0:
+        if r.shape[0] == 0:
             return
         pix = (self.pixels(slots, wi) if pixels is None else pixels).reshape(-1)  # (levels*N,)
         current = self.current[slots].repeat(len(self.heights))
@@ -133,10 +161,26 @@ class AffinityMap:
                 channel.index_add_(0, pix, values.repeat(len(self.heights)))
 
 
-def cleared_map(previous: AffinityMap | None, n_slots: int, height: int, levels: int, tol: float, prior: float, extra_channels: int = 0) -> AffinityMap:
+def cell_tables(heights: list[int], env_shape: tuple[int, int]) -> tuple[list[torch.Tensor], list[torch.Tensor], list[bool]]:
+    """Per level, the cell row of every environment row, the cell column of every column, and
+    whether the level's cells are unions of whole pixels (h divides H and 2h divides W).
+
+    Returns:
+        ``(rows, cols, nested)``: lists of (H,) and (W,) int64 tensors ``i h // H`` and
+        ``j 2h // W``, and of bools.
+    """
+    H, W = env_shape
+    i, j = torch.arange(H, dtype=torch.int64), torch.arange(W, dtype=torch.int64)
+    return [i * h // H for h in heights], [j * (2 * h) // W for h in heights], [H % h == 0 and W % (2 * h) == 0 for h in heights]
+
+
+def cleared_map(
+    previous: AffinityMap | None, n_slots: int, height: int, levels: int, tol: float, prior: float, extra_channels: int = 0,
+    env: EnvironmentMap | None = None,
+) -> AffinityMap:
     """An empty map for ``n_slots`` points: ``previous`` cleared by an epoch bump when it is big
     enough (no allocation, no memset), else a new one."""
     if previous is not None and previous.n_slots >= n_slots:
         previous.clear()
         return previous
-    return AffinityMap(n_slots, height, levels, tol, prior, extra_channels)
+    return AffinityMap(n_slots, height, levels, tol, prior, extra_channels, env)

@@ -20,6 +20,7 @@ import torch
 
 from .envmap import luminance
 from .estimator import GatherResult, Moments, shade, traced_directions, traced_origins, traced_rays
+from .samplers.base import Feedback
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
 from .sequences import ROULETTE_STREAM, RandomSequence, make_sequence
 
@@ -130,7 +131,11 @@ def gather_rounds(
             u = directions.sample(ra, done[active], K).reshape(-1, sampler.dims)  # (A*K, dims)
             rec = sampler.sample(u, normals[ra, None].expand(A, K, 3).reshape(-1, 3))
             slots = active.repeat_interleave(K)  # (A*K,) map of each candidate
-            a = rule.accept(slots, rec.wi) if rule is not None else torch.ones_like(rec.weight)
+            if rule is not None:
+                pixels = rule.pixels(slots, rec)
+                a = rule.accept(slots, pixels)
+            else:
+                a = torch.ones_like(rec.weight)
             xi = roulette.sample(ra, done[active], K).reshape(-1)
             keep = ((rec.weight > 0) & (xi < a)).reshape(A, K)
             if budget == "candidates":
@@ -146,10 +151,10 @@ def gather_rounds(
             if rule is not None and idx.numel():
                 returned = L[idx] * (w[idx] > 0)[:, None]  # radiance the traced rays brought back
                 base_weight = rec.weight[idx]
-                rule.observe(
-                    slots[idx], rec.wi[idx], a[idx], returned, Le_predicted,
+                rule.observe(Feedback(
+                    slots[idx], pixels[:, idx], a[idx], returned, Le_predicted,
                     luminance(returned.to(torch.float64)) * base_weight, luminance(Le_predicted.to(torch.float64)) * base_weight,
-                )
+                ))
             if rule is not None:
                 rule.count(active, counted.sum(1))
             moments.add(ra, L.view(A, K, 3), w.view(A, K), counted)

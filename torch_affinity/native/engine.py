@@ -20,16 +20,21 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..affinity_map import cell_tables, level_heights
+from ..envmap import EnvironmentMap
 from ..samplers.affinity import AffinitySampler, EfficiencyRule, PaperRule, luminance_ratio
 from ..samplers.cosine import CosineSampler
 from ..samplers.environment import EnvironmentSampler
 from ..samplers.mixture import MixtureSampler
 from ..scene import Scene
-from ..sequences import ROULETTE_STREAM, hash32
+from ..sequences import ROULETTE_STREAM, HaltonSequence, hash32
 from . import kernels as K
 
 DEFAULT_GROUP = 128
 """Points per group: their maps stay in cache, and one Embree call per round covers them all."""
+
+HALTON_TABLE = 1 << 16
+"""Counters below this read the radical inverses from a table (the values HaltonSequence uses)."""
 
 _MASK32 = 0xFFFFFFFF
 
@@ -50,10 +55,13 @@ class _Base:
 class _Rule:
     kind: int
     round_size: int | None
-    params: np.ndarray  # (5,) prior, tol, floor, cost, height
+    params: np.ndarray  # (4,) prior, tol, floor, cost
     heights: np.ndarray  # (levels,) int64
     offsets: np.ndarray  # (levels,) int64
     a_min: np.ndarray  # (levels,) float64
+    row_cells: np.ndarray  # (levels, H) int64
+    col_cells: np.ndarray  # (levels, W) int64
+    nested: np.ndarray  # (levels,) bool
 
 
 def _base(sampler) -> _Base | None:
@@ -69,32 +77,40 @@ def _base(sampler) -> _Base | None:
     return None
 
 
-def _rule(sampler) -> _Rule | None:
+def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
     """The native description of the acceptance (a = 1 for a base sampler), or None."""
+    shape = (env.height, env.width)
     if not isinstance(sampler, AffinitySampler):
-        return _Rule(K.NO_RULE, None, np.zeros(5), np.ones(1, np.int64), np.zeros(1, np.int64), np.ones(1))
-    rule = sampler.rule
-    if type(rule) is PaperRule:
-        if rule.rating is not luminance_ratio:
+        heights = [1]
+        kind, round_size, params, a_min = K.NO_RULE, None, np.zeros(4), [1.0]
+    else:
+        rule = sampler.rule
+        if rule.env is not env:
             return None
-        heights = [max(1, rule.height >> k) for k in range(rule.levels)]
-        sizes = [2 * h * h for h in heights]
-        a_min = [1.0 if rule.tol * h * h <= 1.0 else 1.0 / (rule.tol * h * h) for h in heights]
-        params = np.array([rule.prior, rule.tol, 0.0, 0.0, heights[0]], np.float64)
-        offsets = np.cumsum([0] + sizes[:-1])
-        return _Rule(K.PAPER, sampler.round_size, params, np.array(heights, np.int64), offsets.astype(np.int64), np.array(a_min))
-    if type(rule) is EfficiencyRule:
-        params = np.array([rule.prior, 0.0, rule.floor, rule.cost, rule.height], np.float64)
-        return _Rule(K.EFFICIENT, sampler.round_size, params, np.array([rule.height], np.int64), np.zeros(1, np.int64), np.ones(1))
-    return None
+        round_size = sampler.round_size
+        if type(rule) is PaperRule and rule.rating is luminance_ratio:
+            heights = level_heights(rule.height, rule.levels)
+            a_min = [1.0 if rule.tol * h * h <= 1.0 else 1.0 / (rule.tol * h * h) for h in heights]
+            kind, params = K.PAPER, np.array([rule.prior, rule.tol, 0.0, 0.0])
+        elif type(rule) is EfficiencyRule:
+            heights, a_min = [rule.height], [1.0]
+            kind, params = K.EFFICIENT, np.array([rule.prior, 0.0, rule.floor, rule.cost])
+        else:
+            return None
+    offsets = np.cumsum([0] + [2 * h * h for h in heights[:-1]])
+    rows, cols, nested = cell_tables(heights, shape)
+    return _Rule(
+        kind, round_size, params.astype(np.float64), np.array(heights, np.int64), offsets.astype(np.int64), np.array(a_min, np.float64),
+        torch.stack(rows).numpy(), torch.stack(cols).numpy(), np.array(nested, np.bool_),
+    )
 
 
 def supports(sampler) -> bool:
     """Whether the native loop runs ``sampler``: environment, cosine and their one-sample mixture
     (environment first, one map), bare or under an :class:`AffinitySampler` with either rule and
     the default rating. Other samplers run on the torch engine."""
-    base = sampler.base if isinstance(sampler, AffinitySampler) else sampler
-    return _base(base) is not None and _rule(sampler) is not None
+    base = _base(sampler.base if isinstance(sampler, AffinitySampler) else sampler)
+    return base is not None and _rule(sampler, base.env.env) is not None
 
 
 _announced = False
@@ -127,6 +143,8 @@ class _Workspace:
         self.ray_o = np.empty((rays, 3), np.float32)
         self.ray_d = np.empty((rays, 3), np.float32)
         self.ray_wi = np.empty((rays, 3), np.float64)
+        self.ray_er = np.empty(rays, np.int64)
+        self.ray_ec = np.empty(rays, np.int64)
         self.ray_w = np.empty(rays, np.float64)
         self.ray_bw = np.empty(rays, np.float64)
         self.ray_a = np.empty(rays, np.float64)
@@ -179,7 +197,7 @@ def run(
         The per-point sums (:class:`NativeSums`).
     """
     base = _base(sampler.base if isinstance(sampler, AffinitySampler) else sampler)
-    rule = _rule(sampler)
+    rule = _rule(sampler, base.env.env) if base is not None else None
     if base is None or rule is None:
         raise ValueError(f"the native engine cannot run {type(sampler).__name__}; use engine='torch'")
     _announce_compilation()
@@ -201,9 +219,13 @@ def run(
     shape = np.array(dist.shape(), np.int64)
     R = np.ascontiguousarray(env.to_world.numpy(), np.float64)
     rgb = np.ascontiguousarray(env.env._flat_rgb.numpy(), np.float32)
+    col_phi = np.arange(dist.cols) * (2.0 * np.pi / dist.cols)
+    col_cos, col_sin = np.cos(col_phi), np.sin(col_phi)
     seq_kind = {"halton": K.HALTON, "random": K.RANDOM}[sequence]
     stream = 0 if seq_kind == K.HALTON else 1
     keys = np.array([_key(seed, stream, 0), _key(seed, stream, 1), _key(seed, ROULETTE_STREAM + 1, 0)], np.int64)
+    most = int(limit_np.max() if traced_budget else goal_np.max())
+    halton_table = np.ascontiguousarray(HaltonSequence(2)._points(min(most, HALTON_TABLE)).numpy())
 
     group = max(1, min(int(group_size), P))
     if rule.kind == K.NO_RULE:
@@ -211,7 +233,7 @@ def run(
     else:
         round_size = rule.round_size
     round_size = max(1, min(round_size, int(limit_np.max() if traced_budget else goal_np.max())))
-    pixels = int((2 * rule.heights * rule.heights).sum()) if rule.kind != K.NO_RULE else 1
+    pixels = int((2 * rule.heights * rule.heights).sum())
     budget = K.TRACED if traced_budget else K.CANDIDATES
 
     if scene is None:
@@ -243,19 +265,19 @@ def run(
         while still:
             n = K.draw_round(
                 points, active, round_size, budget, goal_np, limit_np, done, sums.traced, normals_np, origins_np,
-                seq_kind, keys, base.kind, base.fraction,
-                marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb,
-                rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min,
-                ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
+                seq_kind, keys, halton_table, base.kind, base.fraction,
+                marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
+                rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_cells, rule.col_cells, rule.nested,
+                ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
             )
             if n < 0:
                 raise FloatingPointError("the paper rule produced a non-finite acceptance")
             hit = trace(ws.ray_o[:n], ws.ray_d[:n]) if (trace is not None and n) else no_hit[:n]
             still = K.update_round(
                 points, active, budget, goal_np, limit_np, n, hit, emissive, face_radiance,
-                ws.ray_slot, ws.ray_wi, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
+                ws.ray_slot, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
                 sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, done,
-                rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets,
+                rule.kind, current, ws.cells, stats, rule.heights, rule.offsets, rule.row_cells, rule.col_cells, rule.nested, R,
             )
             if still < 0:
                 raise ValueError("ratings must be finite and non-negative")

@@ -101,7 +101,7 @@ def clamp(x, lo, hi):
 
 @_inline
 def env_pixel(wx, wy, wz, R, H, W):
-    """``EnvironmentMap.pixel_index`` of one world direction: map frame, angles, pixel."""
+    """``EnvironmentMap.pixel_index`` of one world direction: map frame, angles, (row, col)."""
     mx = wx * R[0] + wy * R[3] + wz * R[6]
     my = wx * R[1] + wy * R[4] + wz * R[7]
     mz = wx * R[2] + wy * R[5] + wz * R[8]
@@ -113,14 +113,35 @@ def env_pixel(wx, wy, wz, R, H, W):
         phi = 0.0
     row = int(theta * (H / math.pi))
     col = int(phi * (W / TWO_PI))
-    return clamp(row, 0, H - 1) * W + clamp(col, 0, W - 1)
+    return clamp(row, 0, H - 1), clamp(col, 0, W - 1)
+
+
+_R6, _R12, _R20, _R30, _R42, _R56, _R72, _R90, _R110, _R132 = (1.0 / k for k in (6, 12, 20, 30, 42, 56, 72, 90, 110, 132))
+SMALL_ANGLE = 0.1
+"""Widest pixel (in phi) whose in-pixel offset takes the polynomial sine and cosine below."""
 
 
 @_inline
-def sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, shape, R):
+def sincos_offset(col, f, step, col_cos, col_sin):
+    """``cos`` and ``sin`` of ``(col + f) * step`` from the column edge's tabulated values and
+    Taylor polynomials of the offset ``d = f * step`` (exact to 1e-22 for ``step <= 0.1``;
+    libm for wider pixels). Agrees with ``math.cos``/``math.sin`` to a few ulps."""
+    if step > SMALL_ANGLE:
+        phi = (col + f) * step
+        return math.cos(phi), math.sin(phi)
+    d = f * step
+    d2 = d * d
+    sin_d = d * (1.0 - d2 * _R6 * (1.0 - d2 * _R20 * (1.0 - d2 * _R42 * (1.0 - d2 * _R72 * (1.0 - d2 * _R110)))))
+    cos_d = 1.0 - d2 * 0.5 * (1.0 - d2 * _R12 * (1.0 - d2 * _R30 * (1.0 - d2 * _R56 * (1.0 - d2 * _R90 * (1.0 - d2 * _R132)))))
+    c, s = col_cos[col], col_sin[col]
+    return c * cos_d - s * sin_d, s * cos_d + c * sin_d
+
+
+@_inline
+def sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, shape, R, col_cos, col_sin):
     """``samplers.environment._choose_pixels`` and ``_directions`` for one candidate.
 
-    Returns ``(x, y, z, pixel)``: the world direction and the flat pixel index.
+    Returns ``(x, y, z, row, col)``: the world direction and the pixel.
     """
     H, W, Gm, Gc, steps_m, steps_c = shape[0], shape[1], shape[2], shape[3], shape[4], shape[5]
     row = invert_cdf(marginal, m_guide, u0, 0, H, Gm, steps_m)
@@ -142,16 +163,16 @@ def sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, shape
     if width < 1e-300:
         width = 1e-300
     f1 = clamp((u1 - d0) / width, 0.0, INSIDE)
-    phi = (col + f1) * (TWO_PI / W)
+    cos_p, sin_p = sincos_offset(col, f1, TWO_PI / W, col_cos, col_sin)
     s = 1.0 - cos_t * cos_t
     sin_t = math.sqrt(s if s > 0.0 else 0.0)
-    a = sin_t * math.cos(phi)
-    b = sin_t * math.sin(phi)
+    a = sin_t * cos_p
+    b = sin_t * sin_p
     c = cos_t
     x = R[0] * a + R[1] * b + R[2] * c
     y = R[3] * a + R[4] * b + R[5] * c
     z = R[6] * a + R[7] * b + R[8] * c
-    return x, y, z, row * W + col
+    return x, y, z, row, col
 
 
 @_inline
@@ -184,33 +205,42 @@ def cosine_weight(x, y, z, nx, ny, nz, pdf):
 
 
 @_inline
-def direction_angles(x, y, z, wrap):
-    """theta and phi of a unit direction (``warp.direction_to_spherical`` when ``wrap``)."""
-    theta = math.acos(clamp(z, -1.0, 1.0))
-    phi = math.atan2(y, x)
+def halton(c, dim, table):
+    """The radical inverse of counter ``c`` in base 2 (dim 0) or 3 (dim 1): from ``table``
+    (HaltonSequence's own values) below its length, else computed the same way."""
+    if c < table.shape[0]:
+        return table[c, dim]
+    return radical_inverse(c, 2) if dim == 0 else radical_inverse(c, 3)
+
+
+@_inline
+def map_angles(x, y, z, R):
+    """theta and phi of a world direction in the environment map's frame
+    (``warp.direction_to_spherical(env.to_map(wi))``)."""
+    mx = x * R[0] + y * R[3] + z * R[6]
+    my = x * R[1] + y * R[4] + z * R[7]
+    mz = x * R[2] + y * R[5] + z * R[8]
+    theta = math.acos(clamp(mz, -1.0, 1.0))
+    phi = math.atan2(my, mx)
     if phi < 0:
         phi += TWO_PI
-    if wrap and phi >= TWO_PI:
+    if phi >= TWO_PI:
         phi = 0.0
     return theta, phi
 
 
 @_inline
-def paper_pixel(theta, phi, slot, level, heights, offsets, pixels_per_slot):
-    """``AffinityMap.pixels`` at one level."""
+def map_pixel(slot, level, env_row, env_col, theta, phi, pixels_per_slot, heights, offsets, row_cells, col_cells, nested):
+    """``AffinityMap.pixels`` at ``level``: from the environment pixel where the level's cells
+    are unions of pixels (``nested``), else from the map-frame angles."""
     h = heights[level]
-    row = clamp(int(theta * (h / math.pi)), 0, h - 1)
-    col = clamp(int(phi * (2 * h / TWO_PI)), 0, 2 * h - 1)
-    return slot * pixels_per_slot + offsets[level] + row * (2 * h) + col
-
-
-@_inline
-def efficient_cell(x, y, z, slot, height):
-    """The cell index of ``samplers.affinity._efficient_acceptance``."""
-    theta, phi = direction_angles(x, y, z, False)
-    row = clamp(int(theta * (height / math.pi)), 0, height - 1)
-    col = clamp(int(phi * (height / math.pi)), 0, 2 * height - 1)
-    return slot * (2 * height * height) + row * (2 * height) + col
+    if nested[level]:
+        cell = row_cells[level, env_row] * (2 * h) + col_cells[level, env_col]
+    else:
+        row = clamp(int(theta * (h / math.pi)), 0, h - 1)
+        col = clamp(int(phi * (2 * h / TWO_PI)), 0, 2 * h - 1)
+        cell = row * (2 * h) + col
+    return slot * pixels_per_slot + offsets[level] + cell
 
 
 @_inline
@@ -221,10 +251,10 @@ def luminance(r, g, b):
 @_jit
 def draw_round(
     points, active, K, budget, goal, limit, done, n_traced, normals, origins,
-    seq_kind, keys, samp_kind, fraction,
-    marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb,
-    rule_kind, current, cells, stats, rule_f, heights, offsets, a_min,
-    ray_slot, ray_o, ray_d, ray_wi, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
+    seq_kind, keys, halton_table, samp_kind, fraction,
+    marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
+    rule_kind, current, cells, stats, rule_f, heights, offsets, a_min, row_cells, col_cells, nested,
+    ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
 ):
     """One round of K candidates for every active slot of a group: numbers, base sample,
     support test, acceptance, roulette, and append of the kept rays.
@@ -238,16 +268,23 @@ def draw_round(
         normals: (P, 3) float64; origins: (P, 3) float32 offset ray origins.
         seq_kind, keys: numbers; ``keys`` (3,) int64: the direction keys of dims 0 and 1
             (stream 0 of the Halton shifts, or stream 1 of random numbers), then the roulette
-            key (stream 8); see ``sequences.hash_uniform``.
-        samp_kind, fraction, marginal .. rgb: the base sampler (its tables, float64/int32).
+            key (stream 8); see ``sequences.hash_uniform``. halton_table: (n, 2) float64
+            radical inverses in bases 2 and 3 of the counters below n.
+        samp_kind, fraction, marginal .. col_sin: the base sampler (its tables, float64/int32;
+            col_cos, col_sin: (W,) float64 cos and sin of every column's first phi).
         rule_kind: the acceptance rule; current: (G,) float64 epoch of each slot's map;
             cells: (G * pixels, 4) float64 map records (epoch, then the channels: ``sum r w``,
             ``sum w``, and the efficient rule's ``sum u_pred^2 w``), one cache line each; a
-            record whose epoch is not its slot's is empty; stats: (G, 4) float64 per-slot sums of the efficient
-            rule (candidates, u / a, u^2 / a, u_pred^2 / a) and (G, 3) derived for this round;
-            rule_f: (5,) float64 (prior, tol, floor, cost, height) ; heights/offsets/a_min:
-            the paper rule's pyramid.
-        ray_*: output buffers of at least (active slots) x K rays.
+            record whose epoch is not its slot's is empty; stats: (G, 4) float64 per-slot
+            sums of the efficient rule (candidates, u / a, u^2 / a, u_pred^2 / a); rule_f: (4,)
+            float64 (prior, tol, floor, cost); heights, offsets, a_min: (levels,) the pyramid
+            (one level for the efficient rule); row_cells, col_cells: (levels, H) and
+            (levels, W) int64 map cell row of every environment row and column, nested:
+            (levels,) bool whether a level's cells are unions of pixels
+            (``affinity_map.cell_tables``).
+        ray_*: output buffers of at least (active slots) x K rays (slot, origin, float32
+            direction, environment pixel row and column, weight ``bw / a``, base weight ``bw``,
+            acceptance, predicted radiance).
         counted: (G,) int64 output, candidates counted this round per slot; first_ray: (G,)
             int64 output, the buffer index of the slot's candidate 0 (-1: not traced).
 
@@ -258,7 +295,9 @@ def draw_round(
     H, W = shape[0], shape[1]
     n_rays = 0
     prior, floor_, cost = rule_f[0], rule_f[2], rule_f[3]
-    height = int(rule_f[4])
+    fine_levels = False
+    for level in range(heights.shape[0]):
+        fine_levels = fine_levels or not nested[level]
     levels = heights.shape[0]
     pixels_per_slot = 0
     for level in range(levels):
@@ -310,27 +349,27 @@ def draw_round(
             n_counted += 1
             c = start + j
             if seq_kind == HALTON:
-                u0 = frac_sum(radical_inverse(c, 2), shift0)
-                u1 = frac_sum(radical_inverse(c, 3), shift1)
+                u0 = frac_sum(halton(c, 0, halton_table), shift0)
+                u1 = frac_sum(halton(c, 1, halton_table), shift1)
             else:
                 u0 = hash_unit(h0, c)
                 u1 = hash_unit(h1, c)
-            # Base sample.
+            # Base sample; (er, ec) is the environment pixel of the direction.
             if samp_kind == ENV:
-                x, y, z, pix = sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, shape, R)
-                pdf = pixel_pdf[pix]
+                x, y, z, er, ec = sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, shape, R, col_cos, col_sin)
+                pdf = pixel_pdf[er * W + ec]
                 cos = x * nx + y * ny + z * nz
                 bw = cos / pdf if (cos > 0 and pdf > 0) else 0.0
             elif samp_kind == COSINE:
                 x, y, z, lz = sample_cosine(u0, u1, nx, ny, nz)
                 bw = math.pi if lz > 0 else 0.0
-                pix = -1
+                er, ec = -1, -1
             else:
                 if u0 < fraction:
                     v0 = u0 / (fraction if fraction > 1e-300 else 1e-300)
                     v0 = clamp(v0, 0.0, MIX_TOP)
-                    x, y, z, pix = sample_env(v0, u1, marginal, m_guide, conditional, c_guide, cos_edges, shape, R)
-                    pa = pixel_pdf[pix]
+                    x, y, z, er, ec = sample_env(v0, u1, marginal, m_guide, conditional, c_guide, cos_edges, shape, R, col_cos, col_sin)
+                    pa = pixel_pdf[er * W + ec]
                     cs = x * nx + y * ny + z * nz
                     pb = (cs if cs > 0.0 else 0.0) * INV_PI
                 else:
@@ -338,34 +377,38 @@ def draw_round(
                     v0 = (u0 - fraction) / (rest if rest > 1e-300 else 1e-300)
                     v0 = clamp(v0, 0.0, MIX_TOP)
                     x, y, z, lz = sample_cosine(v0, u1, nx, ny, nz)
-                    pix = env_pixel(x, y, z, R, H, W)
-                    pa = pixel_pdf[pix]
+                    er, ec = env_pixel(x, y, z, R, H, W)
+                    pa = pixel_pdf[er * W + ec]
                     pb = (lz if lz > 0.0 else 0.0) * INV_PI
                 pdf = fraction * pa + (1.0 - fraction) * pb
                 bw = cosine_weight(x, y, z, nx, ny, nz, pdf)
             if bw <= 0:
                 continue  # outside the BSDF support (or nothing to sample): counted, not traced
+            if er < 0:
+                er, ec = env_pixel(x, y, z, R, H, W)
+            theta, phi = 0.0, 0.0
+            if fine_levels:
+                theta, phi = map_angles(x, y, z, R)
             # Acceptance from the map as it was before the round.
             a = 1.0
             if rule_kind == EFFICIENT:
                 if scale > 0:
-                    cell = efficient_cell(x, y, z, g, height)
+                    q = map_pixel(g, 0, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_cells, col_cells, nested)
                     s2 = 0.0
                     t = 0.0
                     share = 0.0
-                    if cells[cell, 0] == current[g]:
-                        s2 = cells[cell, 1]
-                        t = cells[cell, 2]
-                        share = cells[cell, 3] * inv_pred
+                    if cells[q, 0] == current[g]:
+                        s2 = cells[q, 1]
+                        t = cells[q, 2]
+                        share = cells[q, 3] * inv_pred
                     a = scale * math.sqrt((s2 + prior_m2) / (t + prior))
                     sh2 = share * share
                     if sh2 > a:
                         a = sh2
                     a = clamp(a, floor_, 1.0)
             elif rule_kind == PAPER:
-                theta, phi = direction_angles(x, y, z, True)
                 for level in range(levels):
-                    q = paper_pixel(theta, phi, g, level, heights, offsets, pixels_per_slot)
+                    q = map_pixel(g, level, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_cells, col_cells, nested)
                     if cells[q, 0] == current[g]:
                         den = cells[q, 2] + prior
                         a_t = (cells[q, 1] + prior) / (den if den > 1e-300 else 1e-300)
@@ -382,10 +425,9 @@ def draw_round(
                 if not (xi < a):
                     continue
             # Kept: append the ray.
-            if pix < 0:
-                pix = env_pixel(x, y, z, R, H, W)
             if j == 0:
                 first_ray[g] = n_rays
+            pix = er * W + ec
             ray_slot[n_rays] = g
             ray_o[n_rays, 0] = origins[p, 0]
             ray_o[n_rays, 1] = origins[p, 1]
@@ -396,6 +438,8 @@ def draw_round(
             ray_wi[n_rays, 0] = x
             ray_wi[n_rays, 1] = y
             ray_wi[n_rays, 2] = z
+            ray_er[n_rays] = er
+            ray_ec[n_rays] = ec
             ray_bw[n_rays] = bw
             ray_a[n_rays] = a
             ray_w[n_rays] = bw / a
@@ -411,9 +455,9 @@ def draw_round(
 @_jit
 def update_round(
     points, active, budget, goal, limit, n_rays, hit, emissive, face_radiance,
-    ray_slot, ray_wi, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
+    ray_slot, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
     count, shift, sum1, sum2, n_traced, done,
-    rule_kind, current, cells, stats, rule_f, heights, offsets,
+    rule_kind, current, cells, stats, heights, offsets, row_cells, col_cells, nested, R,
 ):
     """Fold one round's trace into the moments, the traced counts and the rule's state.
 
@@ -425,15 +469,17 @@ def update_round(
         ray_*, counted, first_ray: from :func:`draw_round`.
         count, shift, sum1, sum2: (P,) int64 and (P, 3) float64 moments (``gather._Moments``).
         n_traced, done: (P,) int64 totals, advanced here.
-        rule_kind .. offsets: the rule's state, as in :func:`draw_round`.
+        rule_kind .. nested: the rule's state, as in :func:`draw_round`; R: (9,) float64
+            the map-to-world rotation.
 
     Returns:
         The slots still active, or -1 when a rating is negative or not finite.
     """
     G = points.shape[0]
     levels = heights.shape[0]
-    prior = rule_f[0]
-    height = int(rule_f[4])
+    fine_levels = False
+    for level in range(levels):
+        fine_levels = fine_levels or not nested[level]
     pixels_per_slot = 0
     for level in range(levels):
         pixels_per_slot += 2 * heights[level] * heights[level]
@@ -492,14 +538,16 @@ def update_round(
         want = luminance(np.float64(ray_Le[r, 0]), np.float64(ray_Le[r, 1]), np.float64(ray_Le[r, 2]))
         a = ray_a[r]
         inv_a = 1.0 / a
-        x, y, z = ray_wi[r, 0], ray_wi[r, 1], ray_wi[r, 2]
-        theta, phi = direction_angles(x, y, z, True)
+        er, ec = ray_er[r], ray_ec[r]
+        theta, phi = 0.0, 0.0
+        if fine_levels:
+            theta, phi = map_angles(ray_wi[r, 0], ray_wi[r, 1], ray_wi[r, 2], R)
         if rule_kind == PAPER:
             rating = got / want if want > 0 else (1.0 if got > 0 else 0.0)
             if not (rating >= 0.0) or rating == math.inf:
                 return -1
             for level in range(levels):
-                q = paper_pixel(theta, phi, g, level, heights, offsets, pixels_per_slot)
+                q = map_pixel(g, level, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_cells, col_cells, nested)
                 if cells[q, 0] != current[g]:
                     cells[q, 1] = 0.0
                     cells[q, 2] = 0.0
@@ -510,7 +558,7 @@ def update_round(
             bw = ray_bw[r]
             u = got * bw
             u_pred = want * bw
-            q = paper_pixel(theta, phi, g, 0, heights, offsets, pixels_per_slot)
+            q = map_pixel(g, 0, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_cells, col_cells, nested)
             if cells[q, 0] != current[g]:
                 cells[q, 1] = 0.0
                 cells[q, 2] = 0.0

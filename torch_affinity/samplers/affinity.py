@@ -39,8 +39,10 @@ from typing import Callable
 import torch
 
 from ..affinity_map import MIN_AFFINITY, AffinityMap, cleared_map
-from ..envmap import luminance
-from ..warp import TWO_PI
+from ..envmap import EnvironmentMap, luminance
+from .base import Feedback
+from .mixture import MixtureSampler
+from .record import DirectionSample
 
 Rating = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -56,33 +58,44 @@ def luminance_ratio(L: torch.Tensor, Le: torch.Tensor) -> torch.Tensor:
 
 
 class PaperRule:
-    """The paper's acceptance: the affinity map's value at the candidate's direction."""
+    """The paper's acceptance: the affinity map's value at the candidate's direction.
 
-    def __init__(self, height: int, levels: int, tol: float, prior: float, rating: Rating) -> None:
+    Args:
+        height, levels, tol, prior: the pyramid (see :class:`~torch_affinity.affinity_map.AffinityMap`).
+        rating: rating of a traced ray ``(L, Le) -> r``.
+        env: the environment map whose frame and pixels the cells are laid over, or ``None``.
+    """
+
+    def __init__(self, height: int, levels: int, tol: float, prior: float, rating: Rating, env: EnvironmentMap | None = None) -> None:
         self.height, self.levels, self.tol, self.prior, self.rating = height, levels, tol, prior, rating
+        self.env = env
         self.map: AffinityMap | None = None
 
     def start(self, n_slots: int) -> None:
         """Empty maps for a tile of ``n_slots`` points (reused across tiles: an epoch bump)."""
-        self.map = cleared_map(self.map, n_slots, self.height, self.levels, self.tol, self.prior)
+        self.map = cleared_map(self.map, n_slots, self.height, self.levels, self.tol, self.prior, env=self.env)
 
-    def accept(self, slots: torch.Tensor, wi: torch.Tensor) -> torch.Tensor:
-        """Acceptance (N,) float64 of candidates ``wi`` (N, 3) of points ``slots`` (N,)."""
-        return self.map.affinity(slots, wi)
+    def pixels(self, slots: torch.Tensor, rec: DirectionSample) -> torch.Tensor:
+        """Map pixels (levels, N) int64 of candidates ``rec`` of points ``slots`` (N,)."""
+        return self.map.pixels(slots, rec.wi, rec.pixel)
 
-    def observe(self, slots: torch.Tensor, wi: torch.Tensor, a: torch.Tensor, L: torch.Tensor, Le: torch.Tensor, u: torch.Tensor, u_pred: torch.Tensor) -> None:
-        """Feed back traced rays: returned ``L`` and predicted ``Le`` (N, 3), acceptance ``a`` (N,)."""
-        r = self.rating(L, Le)
+    def accept(self, slots: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
+        """Acceptance (N,) float64 of candidates at ``pixels`` (levels, N) of points ``slots`` (N,)."""
+        return self.map.affinity(slots, None, pixels)
+
+    def observe(self, feedback: Feedback) -> None:
+        """Rate the traced rays (returned against predicted radiance) into the map, weights ``1 / a``."""
+        r = self.rating(feedback.L, feedback.Le)
         if bool((r < 0).any()) or not bool(torch.isfinite(r).all()):
             raise ValueError("ratings must be finite and non-negative")
-        self.map.update(slots, wi, r, 1.0 / a)
+        self.map.update(feedback.slots, None, r, 1.0 / feedback.a, feedback.pixels)
 
     def count(self, slots: torch.Tensor, candidates: torch.Tensor) -> None:
         """The paper's rule keeps no per-point statistics."""
 
 
 def _efficient_acceptance(
-    wi: torch.Tensor,
+    pix: torch.Tensor,
     slot: torch.Tensor,
     epoch: torch.Tensor,
     current: torch.Tensor,
@@ -94,7 +107,6 @@ def _efficient_acceptance(
     inv_predicted: torch.Tensor,
     floor: float,
     prior: float,
-    height: int,
 ) -> torch.Tensor:
     """``a = clamp(max(scale sqrt(M2_j), P_j^2), floor, 1)`` per candidate.
 
@@ -105,24 +117,17 @@ def _efficient_acceptance(
     a = 1, whatever it has returned so far.
 
     Args:
-        wi: (N, 3) float64 directions; slot: (N,) int32 map of each candidate.
+        pix: (N,) int64 map cell of each candidate; slot: (N,) int64 map of each candidate.
         epoch, sum_u2, sum_w: (slots * 2 h^2,) one-level map channels (``sum u^2 / a``,
             ``sum 1 / a`` of the traced rays per cell); current: (slots,) int32.
         predicted_u2: (slots * 2 h^2,) ``sum u_pred^2 / a`` per cell, ``u_pred`` the value the ray
             would have had unoccluded; inv_predicted: (slots,) ``1 / sum u_pred^2 / a`` per point.
         prior_m2, scale: (slots,) float64 ``prior * M2`` and ``sqrt(cost / var)`` (0: no roulette).
-        floor, prior: the rule's parameters; height: map rows h.
+        floor, prior: the rule's parameters.
 
     Returns:
         (N,) float64 acceptance (1 where ``scale`` is 0).
     """
-    z = wi[:, 2].clamp(-1.0, 1.0)
-    theta = torch.acos(z)
-    phi = torch.atan2(wi[:, 1], wi[:, 0])
-    phi = torch.where(phi < 0, phi + TWO_PI, phi)
-    row = (theta * (height / math.pi)).to(torch.int32).clamp(0, height - 1)
-    col = (phi * (height / math.pi)).to(torch.int32).clamp(0, 2 * height - 1)
-    pix = slot.to(torch.int64) * (2 * height * height) + (row * (2 * height) + col).to(torch.int64)
     filled = epoch[pix] == current[slot]
     s2 = torch.where(filled, sum_u2[pix], 0.0)
     t = torch.where(filled, sum_w[pix], 0.0)  # estimated candidates in the cell
@@ -135,7 +140,7 @@ def _efficient_acceptance(
 class EfficiencyRule:
     """Variance x cost optimal acceptance per cell, with a pseudo-ray prior (module docstring)."""
 
-    def __init__(self, height: int, floor: float, candidate_cost: float, prior: float) -> None:
+    def __init__(self, height: int, floor: float, candidate_cost: float, prior: float, env: EnvironmentMap | None = None) -> None:
         if not 0.0 < floor <= 1.0:
             raise ValueError(f"floor must be in (0, 1], got {floor}")
         if not candidate_cost >= 0.0:
@@ -144,19 +149,24 @@ class EfficiencyRule:
             raise ValueError(f"prior must be > 0 for the efficient rule, got {prior}")
         self.height, self.floor, self.prior = height, float(floor), float(prior)
         self.cost = 1.0 + float(candidate_cost)  # of a traced candidate, in rays
+        self.env = env
         self.map: AffinityMap | None = None  # per cell: sum u^2 / a, sum 1 / a, sum u_pred^2 / a
 
     def start(self, n_slots: int) -> None:
         """Empty one-level maps holding ``sum u^2`` and the traced count per cell (reused across
         tiles), and zeroed per-point running sums of ``u / a``, ``u^2 / a`` and of candidates."""
-        self.map = cleared_map(self.map, n_slots, self.height, 1, 0.0, 0.0, extra_channels=1)
+        self.map = cleared_map(self.map, n_slots, self.height, 1, 0.0, 0.0, extra_channels=1, env=self.env)
         self.m2_predicted = torch.zeros(n_slots, dtype=torch.float64)
         self.e_sum = torch.zeros(n_slots, dtype=torch.float64)
         self.m2_sum = torch.zeros(n_slots, dtype=torch.float64)
         self.n = torch.zeros(n_slots, dtype=torch.float64)
 
-    def accept(self, slots: torch.Tensor, wi: torch.Tensor) -> torch.Tensor:
-        """Acceptance (N,) float64 of candidates ``wi`` (N, 3) of points ``slots`` (N,)."""
+    def pixels(self, slots: torch.Tensor, rec: DirectionSample) -> torch.Tensor:
+        """Map cells (1, N) int64 of candidates ``rec`` of points ``slots`` (N,)."""
+        return self.map.pixels(slots, rec.wi, rec.pixel)
+
+    def accept(self, slots: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
+        """Acceptance (N,) float64 of candidates at ``pixels`` (1, N) of points ``slots`` (N,)."""
         n = self.n.clamp_min(1.0)
         m2 = self.m2_sum / n  # the base's second moment per candidate, per point
         var = m2 - (self.e_sum / n) ** 2  # the base's variance per candidate
@@ -168,16 +178,17 @@ class EfficiencyRule:
         scale = torch.where(var > 0, (self.cost / var.clamp_min(1e-300)).sqrt(), torch.zeros_like(var))
         m = self.map
         return _efficient_acceptance(
-            wi, slots.to(torch.int32), m.epoch, m.current, m.sum_rw, m.sum_w,
+            pixels[0], slots, m.epoch, m.current, m.sum_rw, m.sum_w,
             self.prior * m2, scale, m.extra[0], 1.0 / self.m2_predicted.clamp_min(1e-300),
-            self.floor, self.prior, self.height,
+            self.floor, self.prior,
         )
 
-    def observe(self, slots: torch.Tensor, wi: torch.Tensor, a: torch.Tensor, L: torch.Tensor, Le: torch.Tensor, u: torch.Tensor, u_pred: torch.Tensor) -> None:
-        """Feed back traced rays: ``u``, ``u_pred`` (N,) float64 are the unweighted luminance
-        values ``f / p`` returned and predicted (unoccluded)."""
+    def observe(self, feedback: Feedback) -> None:
+        """Add the traced rays' unweighted luminance values ``u``, ``u_pred`` (``f / p``, returned
+        and unoccluded) to their cells and to the point's sums, weighted by ``1 / a``."""
+        slots, a, u, u_pred = feedback.slots, feedback.a, feedback.u, feedback.u_pred
         w = 1.0 / a
-        self.map.update(slots, wi, u * u, w, extra=(u_pred * u_pred * w)[None])
+        self.map.update(slots, None, u * u, w, feedback.pixels, extra=(u_pred * u_pred * w)[None])
         self.e_sum.index_add_(0, slots, u / a)
         self.m2_sum.index_add_(0, slots, u * u / a)
         self.m2_predicted.index_add_(0, slots, u_pred * u_pred / a)
@@ -185,6 +196,16 @@ class EfficiencyRule:
     def count(self, slots: torch.Tensor, candidates: torch.Tensor) -> None:
         """Add the round's counted candidates (A,) of points ``slots`` (A,)."""
         self.n[slots] += candidates.to(torch.float64)
+
+
+def environment_of(base) -> EnvironmentMap | None:
+    """The environment map whose pixels ``base``'s samples report (``DirectionSample.pixel``),
+    or ``None`` when it reports none or mixes two maps."""
+    if isinstance(base, MixtureSampler):
+        a, b = environment_of(base.a), environment_of(base.b)
+        return a if a is b else None
+    env = getattr(base, "env", None)
+    return env if isinstance(env, EnvironmentMap) else None
 
 
 class AffinitySampler:
@@ -233,12 +254,13 @@ class AffinitySampler:
             raise ValueError(f"tol must be finite and >= 0, got {tol}")
         self.base, self.rule_name, self.round_size = base, rule, int(round_size)
         self.dims, self.rays_per_candidate = base.dims, 1
+        env = environment_of(base)
         if rule == "paper":
-            self.rule = PaperRule(resolution or 16, levels or 5, tol, 1.0 if prior is None else prior, rating or luminance_ratio)
+            self.rule = PaperRule(resolution or 16, levels or 5, tol, 1.0 if prior is None else prior, rating or luminance_ratio, env)
         elif rule == "efficient":
             if levels not in (None, 1):
                 raise ValueError("the efficient rule uses one map level")
-            self.rule = EfficiencyRule(resolution or 32, floor, candidate_cost, 4.0 if prior is None else prior)
+            self.rule = EfficiencyRule(resolution or 32, floor, candidate_cost, 4.0 if prior is None else prior, env)
         else:
             raise ValueError(f"unknown acceptance rule {rule!r}: expected 'efficient' or 'paper'")
 

@@ -43,7 +43,8 @@ class CosineSampler:
         cos = local[:, 2]
         pdf = cosine_hemisphere_pdf(cos)
         weight = torch.where(cos > 0, torch.full_like(cos, math.pi), torch.zeros_like(cos))
-        return DirectionSample(wi, pdf, weight, self.env.eval(wi))
+        pixel = self.env.pixel_index(wi)
+        return DirectionSample(wi, pdf, weight, self.env._flat_rgb[pixel], pixel)
 
     def pdf(self, wi: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
         """Solid-angle pdf (N,) float64 of world directions (N, 3) about normals (N, 3)."""

@@ -124,7 +124,7 @@ class EnvironmentSampler:
         n = n.to(torch.float64).contiguous()
         cos_t, phi, pixel, pdf = _choose_pixels(u, self.distribution, self.cos_edges, self.pixel_pdf)
         wi, weight = _directions(cos_t, phi, pdf, n, self.to_world)
-        return DirectionSample(wi, pdf, weight, self._rgb_channels.index_select(1, pixel).T)
+        return DirectionSample(wi, pdf, weight, self._rgb_channels.index_select(1, pixel).T, pixel.to(torch.int64))
 
     def pdf(self, wi: torch.Tensor, n: torch.Tensor | None = None) -> torch.Tensor:
         """Solid-angle pdf (N,) float64 of world directions (N, 3); ``n`` is unused."""

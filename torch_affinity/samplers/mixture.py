@@ -51,11 +51,15 @@ class MixtureSampler:
         Le = torch.empty(u.shape[0], 3, dtype=torch.float32)
         wi[ia], wi[ib] = ra.wi, rb.wi
         Le[ia], Le[ib] = ra.Le, rb.Le
+        pixel = None
+        if ra.pixel is not None and rb.pixel is not None:
+            pixel = torch.empty(u.shape[0], dtype=torch.int64)
+            pixel[ia], pixel[ib] = ra.pixel, rb.pixel
         pdf = torch.empty(u.shape[0], dtype=torch.float64)
         c = self.fraction
         pdf[ia] = c * ra.pdf + (1.0 - c) * self.b.pdf(ra.wi, n[ia])
         pdf[ib] = c * self.a.pdf(rb.wi, n[ib]) + (1.0 - c) * rb.pdf
-        return DirectionSample(wi, pdf, cosine_weight(wi, n, pdf), Le)
+        return DirectionSample(wi, pdf, cosine_weight(wi, n, pdf), Le, pixel)
 
     def pdf(self, wi: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
         """Mixture solid-angle pdf (N,) float64 of directions (N, 3) about normals (N, 3)."""
@@ -102,6 +106,7 @@ class PowerMISSampler:
             torch.stack((ra.pdf, rb.pdf), 1).reshape(-1),
             weight.reshape(-1),
             torch.stack((ra.Le, rb.Le), 1).reshape(-1, 3),
+            None if ra.pixel is None or rb.pixel is None else torch.stack((ra.pixel, rb.pixel), 1).reshape(-1),
         )
 
     def pdf(self, wi: torch.Tensor, n: torch.Tensor) -> torch.Tensor:

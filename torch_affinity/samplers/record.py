@@ -20,12 +20,15 @@ class DirectionSample:
             0 outside the BSDF support: such candidates are counted but never traced.
         Le: (N, 3) float32 radiance the sampler predicts for ``wi``: the unoccluded
             environment radiance in that direction.
+        pixel: (N,) int64 flat index ``row * W + col`` of the environment pixel ``wi`` falls
+            in (where ``Le`` comes from), or ``None`` for samplers that do not know it.
     """
 
     wi: torch.Tensor
     pdf: torch.Tensor
     weight: torch.Tensor
     Le: torch.Tensor
+    pixel: torch.Tensor | None = None
 
 
 def cosine_weight(wi: torch.Tensor, n: torch.Tensor, pdf: torch.Tensor) -> torch.Tensor:
