@@ -28,7 +28,7 @@ import torch_affinity as ta  # noqa: E402
 from torch_affinity.camera import PinholeCamera  # noqa: E402
 from torch_affinity.envmap import luminance  # noqa: E402
 from torch_affinity.metrics import relative_luminance_errors  # noqa: E402
-from torch_affinity.png import to_srgb8  # noqa: E402
+from torch_affinity.io.png import to_srgb8  # noqa: E402
 from torch_affinity.render import render  # noqa: E402
 from torch_affinity.scenes import sphere_shadow  # noqa: E402
 

@@ -31,7 +31,7 @@ import torch  # noqa: E402
 import torch_affinity as ta  # noqa: E402
 from torch_affinity.camera import PinholeCamera  # noqa: E402
 from torch_affinity.envmap import luminance  # noqa: E402
-from torch_affinity.png import to_srgb8  # noqa: E402
+from torch_affinity.io.png import to_srgb8  # noqa: E402
 from torch_affinity.render import render  # noqa: E402
 from torch_affinity.scenes import sphere_shadow  # noqa: E402
 from torch_affinity.sequences import make_sequence  # noqa: E402

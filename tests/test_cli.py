@@ -12,7 +12,7 @@ import pytest
 import trimesh
 
 from torch_affinity.cli import main
-from torch_affinity.exr import write_exr
+from torch_affinity.io.exr import write_exr
 
 OUT_KEYS = {"irradiance", "variance", "traced", "candidates", "seconds"}
 SAMPLERS = ["env", "cosine", "mis", "mis-power"]

@@ -12,7 +12,7 @@ import trimesh
 from torch_affinity import dataset, kernels
 from torch_affinity.cli import main
 from torch_affinity.dataset import Job, View, derive_seed, generate_dataset, load_jobs, regenerate_item, sha256_file
-from torch_affinity.exr import read_exr, read_exr_header, write_exr
+from torch_affinity.io.exr import read_exr, read_exr_header, write_exr
 
 NOISY = (2, 4)
 TARGET = 8

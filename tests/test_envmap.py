@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from torch_affinity import EnvironmentMap, EnvironmentSampler, rotation_to_world
-from torch_affinity.exr import write_exr
+from torch_affinity.io.exr import write_exr
 
 H, W = 8, 16
 

@@ -5,7 +5,7 @@ import OpenEXR
 import pytest
 import torch
 
-from torch_affinity.exr import read_exr, read_exr_header, read_rgb_exr, write_exr
+from torch_affinity.io.exr import read_exr, read_exr_header, read_rgb_exr, write_exr
 
 H, W = 5, 7
 
@@ -163,7 +163,7 @@ def test_failed_write_keeps_old_target_and_removes_temp(tmp_path, rng, monkeypat
 
 
 def test_write_into_missing_directory_fails(tmp_path):
-    with pytest.raises(RuntimeError):
+    with pytest.raises(FileNotFoundError, match="x.exr"):
         write_exr(tmp_path / "missing" / "x.exr", {"Z": np.zeros((H, W))})
     assert os.listdir(tmp_path) == []
 

@@ -19,8 +19,8 @@ from torch_affinity import CosineSampler, EnvironmentMap, EnvironmentSampler, Sc
 from torch_affinity import kernels
 from torch_affinity.camera import PinholeCamera, primary_hits
 from torch_affinity.cli import main
-from torch_affinity.exr import read_exr, read_exr_header, write_exr
-from torch_affinity.png import PNG_SIGNATURE, write_png
+from torch_affinity.io.exr import read_exr, read_exr_header, write_exr
+from torch_affinity.io.png import PNG_SIGNATURE, write_png
 from torch_affinity.render import Image, image_channels, render, write_image_exr
 from torch_affinity.scenefile import load_scene_file
 
@@ -559,12 +559,12 @@ def test_cli_failures_leave_no_output(assets: Path, tmp_path: Path, capsys, monk
     assert "scene file not found" in run_fails(["render", str(tmp_path / "none.toml"), "--out", str(out)], capsys)
     assert "same file" in run_fails(["render", str(good), "--out", str(out), "--png", str(out)], capsys)
     # A failure writing the preview takes the image with it.
-    import torch_affinity.png
+    import torch_affinity.io.png
 
     def fail(path, data):
         raise OSError(f"disk full: {path}")
 
-    monkeypatch.setattr(torch_affinity.png, "write_bytes_atomic", fail)
+    monkeypatch.setattr(torch_affinity.io.png, "write_bytes_atomic", fail)
     assert "disk full" in run_fails(["render", str(good), "--out", str(out), "--png", str(tmp_path / "p.png")], capsys)
     assert os.listdir(tmp_path) == []
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tempfile
 import zipfile
 
 import numpy as np
@@ -13,6 +12,7 @@ import torch
 
 from .envmap import EnvironmentMap
 from .gather import check_points, gather_irradiance
+from .io.atomic import atomic_path
 from .samplers import AffinitySampler, CosineSampler, EnvironmentSampler, MixtureSampler, PowerMISSampler
 from .scene import DEFAULT_RAY_EPSILON, Scene
 
@@ -58,20 +58,9 @@ def load_points(path: str) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def save_npz_atomic(path: str, **arrays: np.ndarray) -> None:
-    """Write an ``.npz`` to a temporary file beside ``path`` and rename it into place."""
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write an ``.npz`` atomically (:func:`torch_affinity.io.atomic.atomic_path`)."""
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, **arrays)
 
 
 def _add_gather(sub: argparse._SubParsersAction) -> None:
@@ -148,7 +137,7 @@ def _add_example(sub: argparse._SubParsersAction) -> None:
 def _run_example(args: argparse.Namespace) -> int:
     import trimesh
 
-    from .exr import write_exr
+    from .io.exr import write_exr
     from .scenes import BUILTIN_SCENES
 
     built = BUILTIN_SCENES[args.scene](points_per_side=args.points_per_side)
@@ -176,7 +165,7 @@ def _run_render(args: argparse.Namespace) -> int:
     import dataclasses
     import math
 
-    from .png import encode_png, to_srgb8, write_bytes_atomic
+    from .io.png import encode_png, to_srgb8, write_bytes_atomic
     from .render import render, write_image_exr
     from .scenefile import load_scene_file
 

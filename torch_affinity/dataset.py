@@ -47,12 +47,12 @@ import json
 import math
 import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 from .camera import PinholeCamera
+from .io.atomic import write_bytes_atomic
 from .scenefile import SceneDescription, load_scene_file
 
 MANIFEST_NAME = "manifest.json"
@@ -417,23 +417,8 @@ def regenerate_item(entry: dict[str, Any], out_dir: str | os.PathLike, path: str
 
 
 def write_json_atomic(path: str | os.PathLike, data: object) -> None:
-    """Write JSON to a temporary file beside ``path``, fsync it, then ``os.replace`` it onto ``path``."""
-    directory, name = os.path.split(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=f".{name}.tmp-", suffix=".json", dir=directory)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=1, sort_keys=True)
-            fh.write("\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write ``data`` as JSON (indent 1, sorted keys) atomically (:func:`torch_affinity.io.atomic.write_bytes_atomic`)."""
+    write_bytes_atomic(path, (json.dumps(data, indent=1, sort_keys=True) + "\n").encode("utf-8"))
 
 
 def _remove_temporaries(out_dir: Path) -> None:

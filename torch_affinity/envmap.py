@@ -98,13 +98,13 @@ class EnvironmentMap:
 
     @classmethod
     def from_exr(cls, path: str | os.PathLike, up: str = "z", rotate_deg: float = 0.0) -> "EnvironmentMap":
-        """Load an RGB equirectangular OpenEXR file (see :func:`torch_affinity.exr.read_rgb_exr`).
+        """Load an RGB equirectangular OpenEXR file (see :func:`torch_affinity.io.exr.read_rgb_exr`).
 
         Raises:
             FileNotFoundError: the file does not exist.
             ValueError: not an RGB EXR, or bad radiance (naming the first bad pixel).
         """
-        from .exr import read_rgb_exr
+        from .io.exr import read_rgb_exr
 
         rgb = read_rgb_exr(path)
         try:

@@ -24,7 +24,7 @@ import torch
 
 from .camera import PinholeCamera, primary_hits
 from .envmap import EnvironmentMap
-from .exr import write_exr
+from .io.exr import write_exr
 from .gather import gather_irradiance
 from .scene import DEFAULT_RAY_EPSILON, Scene
 
@@ -193,13 +193,13 @@ def write_image_exr(path: str, image: Image, settings: dict[str, object] | None 
     ``torch_affinity.seconds`` (the render's wall time).
 
     Args:
-        path: target ``.exr`` path (written through :func:`torch_affinity.exr.write_exr`:
+        path: target ``.exr`` path (written through :func:`torch_affinity.io.exr.write_exr`:
             a temporary file beside it, then ``os.replace``).
         image: the rendered image.
         settings: render settings (sampler, rays, seed, ...); values are stored with ``str``.
 
     Raises:
-        ValueError, TypeError, RuntimeError, OSError: as :func:`torch_affinity.exr.write_exr`.
+        ValueError, TypeError, RuntimeError, OSError: as :func:`torch_affinity.io.exr.write_exr`.
     """
     header = {SETTINGS_PREFIX + "seconds": f"{image.seconds:.6f}"}
     for key, value in (settings or {}).items():

@@ -22,14 +22,14 @@ those bindings behave, and what this module does about it:
 
 from __future__ import annotations
 
-import contextlib
 import numbers
 import os
-import secrets
 
 import numpy as np
 import OpenEXR
 import torch
+
+from .atomic import atomic_path
 
 __all__ = ["read_exr", "read_exr_header", "read_rgb_exr", "write_exr"]
 
@@ -212,8 +212,9 @@ def write_exr(
     """Write a single-part, ZIP-compressed scanline EXR file atomically.
 
     The file is first written to a hidden temporary ``.exr`` file in the same
-    directory, then moved onto ``path`` with ``os.replace``. If anything fails,
-    the temporary file is deleted and any existing ``path`` is left as it was.
+    directory, then moved onto ``path`` (:func:`torch_affinity.io.atomic.atomic_path`).
+    If anything fails, the temporary file is deleted and any existing ``path`` is
+    left as it was.
 
     Non-finite values (``inf``, ``nan``) are written as they are, since HDR
     images may contain them.
@@ -240,20 +241,17 @@ def write_exr(
             reserved or its int value does not fit in int32.
         TypeError: If a channel has a dtype that is not float, int or bool, or
             a header value is not ``str``/``int``/``float``.
-        RuntimeError: If the bindings fail to write the file (e.g. the
-            directory does not exist).
-        OSError: If moving the temporary file onto ``path`` fails.
+        RuntimeError: If the bindings fail to write the file.
+        OSError: If the directory does not exist (``FileNotFoundError``) or
+            moving the temporary file onto ``path`` fails; the message names
+            ``path``.
     """
     path = os.fspath(path)
     planes = _prepare_channels(channels, half)
     attributes = _prepare_header(header)
-    directory, name = os.path.split(os.path.abspath(path))
-    tmp = os.path.join(directory, f".{name}.tmp-{os.getpid()}-{secrets.token_hex(4)}.exr")
-    try:
-        with OpenEXR.File(attributes, planes) as exr:
-            exr.write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(tmp)
-        raise
+    with atomic_path(path, suffix=".exr") as tmp:
+        try:
+            with OpenEXR.File(attributes, planes) as exr:
+                exr.write(tmp)
+        except RuntimeError as err:
+            raise RuntimeError(f"cannot write OpenEXR file {path!r}: {err}") from None

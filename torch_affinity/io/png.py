@@ -7,15 +7,15 @@ non-interlaced, every scanline with filter type 0 (None).
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import struct
-import tempfile
 import zlib
 
 import numpy as np
 import torch
+
+from .atomic import write_bytes_atomic
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -74,26 +74,6 @@ def encode_png(pixels: np.ndarray) -> bytes:
     header = struct.pack(">IIBBBBB", W, H, 8, 2, 0, 0, 0)  # 8 bits, truecolour, deflate, filter 0, no interlace
     rows = np.concatenate([np.zeros((H, 1), np.uint8), pixels.reshape(H, 3 * W)], axis=1)  # filter byte 0 per row
     return PNG_SIGNATURE + _chunk(b"IHDR", header) + _chunk(b"IDAT", zlib.compress(rows.tobytes(), 6)) + _chunk(b"IEND", b"")
-
-
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to a temporary file beside ``path``, then ``os.replace`` it into place.
-
-    On failure the temporary file is removed and an existing ``path`` is left as it was.
-    """
-    path = os.fspath(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.tmp-", dir=os.path.dirname(os.path.abspath(path)))
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(tmp)
-        raise
 
 
 def write_png(path: str | os.PathLike, rgb: np.ndarray | torch.Tensor, exposure: float = 0.0) -> None:
