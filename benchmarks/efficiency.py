@@ -85,7 +85,8 @@ def run(args: argparse.Namespace) -> dict:
         ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1)  # warm-up (compilation)
         wet = min((ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1) for _ in range(3)), key=lambda r: r.seconds)
         c_cand = max(wet.seconds - float(wet.traced.sum()) * c_ray, 0.0) / float(wet.candidates.sum())
-        table = {"candidate_cost_over_ray": c_cand / c_ray if c_ray > 0 else float("inf"), "ns_per_candidate": c_cand * 1e9, "ns_per_ray": c_ray * 1e9, "runs": {}}
+        table = {"candidate_cost_over_ray": c_cand / c_ray if c_ray > 0 else float("inf"),
+                 "ns_per_candidate": c_cand * 1e9, "ns_per_ray": c_ray * 1e9, "runs": {}}
         for budget in args.budgets:
             row: dict = {}
             for label, sampler in samplers(built.env, args.candidate_cost).items():
@@ -132,7 +133,8 @@ def print_scene(name: str, table: dict) -> None:
             if "efficiency_ratio_equal_time" in v:
                 lo, hi = v["ci95_equal_time"]
                 lo2, hi2 = v["ci95_equal_traced"]
-                extra = f"{v['efficiency_ratio_equal_time']:5.2f}x [{lo:.2f}, {hi:.2f}]".ljust(26) + f" {v['efficiency_ratio_equal_traced']:5.2f}x [{lo2:.2f}, {hi2:.2f}]"
+                extra = (f"{v['efficiency_ratio_equal_time']:5.2f}x [{lo:.2f}, {hi:.2f}]".ljust(26)
+                         + f" {v['efficiency_ratio_equal_traced']:5.2f}x [{lo2:.2f}, {hi2:.2f}]")
             print(f"{budget:>6} {label:<14} {v['rel_mse']:9.3g} {v['seconds']:7.3f} {v['traced_per_point']:7.1f} {v['candidates_per_point']:6.0f}  {extra}")
 
 

@@ -75,10 +75,10 @@ class StagedGather:
         for p0 in range(0, P, self.tile):
             rows = torch.arange(p0, min(P, p0 + self.tile))
             R = len(rows)
-            u = timed("sequence", lambda: seq.sample(rows, torch.zeros_like(rows), M).reshape(-1, sampler.dims))
-            rec = timed("sampling", lambda: sampler.sample(u, self.normals[rows, None].expand(R, M, 3).reshape(-1, 3)))
+            u = timed("sequence", lambda: seq.sample(rows, torch.zeros_like(rows), M).reshape(-1, sampler.dims))  # noqa: B023 (timed calls it now)
+            rec = timed("sampling", lambda: sampler.sample(u, self.normals[rows, None].expand(R, M, 3).reshape(-1, 3)))  # noqa: B023 (timed calls it now)
             idx, counts = timed("compaction", traced_rays, rec.weight, R)
-            o, d = timed("compaction", lambda: (traced_origins(self.origins[rows], counts), traced_directions(rec.wi, idx)))
+            o, d = timed("compaction", lambda: (traced_origins(self.origins[rows], counts), traced_directions(rec.wi, idx)))  # noqa: B023 (timed calls it now)
             Le, weight = timed("trace", shade, self.scene, idx, o, d, rec.Le, rec.weight)
             timed("accumulation", moments.add, rows, Le.view(R, M, S, 3), weight.view(R, M, S))
             traced[rows] = counts

@@ -82,7 +82,8 @@ def _mitsuba_worker(job_path: str) -> None:
 
     def load(radiance: np.ndarray, ply: str | None):
         img = np.repeat(np.repeat(radiance[:, ::-1], up, 0), up, 1)
-        d = {"type": "scene", "emitter": {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(img, dtype=np.float32)), "to_world": mi.ScalarTransform4f(M)}}
+        bitmap = mi.Bitmap(np.ascontiguousarray(img, dtype=np.float32))
+        d = {"type": "scene", "emitter": {"type": "envmap", "bitmap": bitmap, "to_world": mi.ScalarTransform4f(M)}}
         if ply:
             d["mesh"] = {"type": "ply", "filename": ply}
         return mi.load_dict(d)
@@ -200,7 +201,8 @@ def run_mitsuba(args, built, pos: torch.Tensor, nrm: torch.Tensor, tmp: str) -> 
         job = os.path.join(tmp, f"job_{built.name}_{variant}.npz")
         np.savez(job, variant=variant, upsample=args.mitsuba_upsample, env=built.env.radiance.numpy(), ply=ply,
                  positions=pos[:P].numpy(), normals=nrm[:P].numpy(), budgets=np.array(budgets), seeds=args.seeds)
-        proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--mitsuba-worker", job], env=env, capture_output=True, text=True, timeout=args.mitsuba_timeout)
+        proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--mitsuba-worker", job],
+                              env=env, capture_output=True, text=True, timeout=args.mitsuba_timeout)
         line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
         if proc.returncode == 0 and line:
             out = json.loads(line[len("RESULT "):])

@@ -21,14 +21,13 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import torch_affinity as ta  # noqa: E402
 from torch_affinity.camera import PinholeCamera  # noqa: E402
 from torch_affinity.envmap import luminance  # noqa: E402
-from torch_affinity.metrics import relative_luminance_errors  # noqa: E402
 from torch_affinity.io.png import to_srgb8  # noqa: E402
+from torch_affinity.metrics import relative_luminance_errors  # noqa: E402
 from torch_affinity.render import render  # noqa: E402
 from torch_affinity.scenes import sphere_shadow  # noqa: E402
 

@@ -25,7 +25,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import torch_affinity as ta  # noqa: E402
@@ -134,7 +133,8 @@ def main(argv: list[str] | None = None) -> None:
         for axx in (ax_a, ax_s):
             axx.set_xticks([])
             axx.set_yticks([])
-        print(f"{n:>5} {float(img.traced[m].double().mean()):9.1f} {img.seconds:7.2f}  point: {int(res.traced[0]):>6} {int(res.candidates[0]):>5} {a.min():12.3f}")
+        print(f"{n:>5} {float(img.traced[m].double().mean()):9.1f} {img.seconds:7.2f}  "
+              f"point: {int(res.traced[0]):>6} {int(res.candidates[0]):>5} {a.min():12.3f}")
     fig.suptitle(f"sphere shadow, affinity sampler (rule={args.rule}) over the environment sampler; insets: yellow pixel, (phi, theta)", fontsize=7, y=1.04)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     fig.savefig(args.out, bbox_inches="tight", pad_inches=0.05)

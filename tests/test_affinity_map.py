@@ -21,13 +21,7 @@ from torch_affinity.affinity_map import MIN_AFFINITY, AffinityMap, level_heights
 TOL = 1e-12
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """One intra-op thread (tiny tensors; two threads spin-wait on a loaded machine). Restored."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tiny tensors; two threads spin-wait on a loaded machine
 
 
 class ReferenceMap:

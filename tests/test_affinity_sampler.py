@@ -25,6 +25,8 @@ import torch
 import trimesh
 
 import torch_affinity as ta
+from conftest import HALF_PLANE_SIZE as QUAD_HALF
+from conftest import half_plane_occluder, pixel_cosine_integral, up_points
 from torch_affinity import affinity_map
 from torch_affinity.adaptive import gather_adaptive
 from torch_affinity.affinity_map import MIN_AFFINITY
@@ -32,20 +34,9 @@ from torch_affinity.samplers.affinity import AffinitySampler, luminance_ratio
 from torch_affinity.scenes import ground_plane, hot_pixel_map, one_pixel_sun, open_sky, window_room
 from torch_affinity.testing import assert_unbiased, detectable_relative_bias
 
-
-@pytest.fixture(autouse=True)
-def _eager_kernels(monkeypatch) -> None:
-    monkeypatch.setenv("TORCH_AFFINITY_COMPILE", "0")
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """One intra-op thread: on a loaded 2-core machine two OpenMP threads spin-wait for a busy
-    core and the same gather runs ~15x slower. Restored afterwards."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+# Kernels run eagerly (compiling costs seconds); one intra-op thread: on a loaded 2-core machine two
+# OpenMP threads spin-wait for a busy core and the same gather runs ~15x slower.
+pytestmark = pytest.mark.usefixtures("eager_kernels", "one_thread")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -56,37 +47,6 @@ def _one_thread():
 def seed_of(*parts) -> int:
     """A fixed seed per test case (stable across runs, unlike ``hash``)."""
     return zlib.crc32("-".join(map(str, parts)).encode()) % 100_000
-
-
-def up_points(P: int, normal=(0.0, 0.0, 1.0)) -> tuple[torch.Tensor, torch.Tensor]:
-    pos = torch.zeros(P, 3)
-    nrm = torch.tensor(normal, dtype=torch.float64)
-    nrm = (nrm / nrm.norm()).to(torch.float32).expand(P, 3).clone()
-    return pos, nrm
-
-
-def pixel_cosine_integral(H: int, W: int, row: int) -> float:
-    """Integral of cos(theta) over one pixel of row ``row`` (upper hemisphere), normal +Z."""
-    t0, t1 = row * math.pi / H, (row + 1) * math.pi / H
-    return (2 * math.pi / W) * (math.sin(t1) ** 2 - math.sin(t0) ** 2) / 2
-
-
-QUAD_HALF = 100.0
-
-
-def half_plane_occluder(edge_phi_deg: float, height: float = 1.0) -> trimesh.Trimesh:
-    """A horizontal quad at ``height`` covering ``0 <= (x, y) . m <= 100``, ``|(x, y) . e| <= 100``,
-    ``m`` at azimuth ``edge_phi - 90``, ``e`` at ``edge_phi`` (as in tests/test_gather.py).
-
-    Seen from the origin it blocks the upward directions whose phi lies within 90 degrees of
-    ``edge_phi - 90`` (all but a sliver near the horizon, see :func:`quad_leak`).
-    """
-    a = math.radians(edge_phi_deg - 90.0)
-    m = np.array([math.cos(a), math.sin(a), 0.0])
-    e = np.array([-math.sin(a), math.cos(a), 0.0])
-    big = QUAD_HALF
-    v = np.array([big * e, big * e + big * m, -big * e + big * m, -big * e]) + np.array([0, 0, height])
-    return trimesh.Trimesh(v, np.array([[0, 1, 2], [0, 2, 3]]), process=False)
 
 
 def quad_leak(psi0_deg: float, psi1_deg: float, height: float = 1.0) -> float:
@@ -117,24 +77,24 @@ H_HOT, ROW_HOT, COL_HOT, L_HOT = 4, 1, 2, 1e6  # hot pixel: theta 45..90 deg, ph
 VISIBLE_HOT = 0.7
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def cap_sphere() -> trimesh.Trimesh:
     sphere = trimesh.creation.icosphere(subdivisions=6, radius=R_CAP)
     sphere.apply_translation([0.0, 0.0, D_CAP])
     return sphere
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def constant_env(L: float = 1.0) -> ta.EnvironmentMap:
     return ta.EnvironmentMap.constant(L, 16)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def hot_env() -> ta.EnvironmentMap:
     return ta.EnvironmentMap(hot_pixel_map(H_HOT, ROW_HOT, COL_HOT, L_HOT))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def case(name: str) -> Case:
     if name == "sphere_cap":
         # A sphere of radius R at height d hides the cone sin(alpha) = R / d around +Z; its
@@ -409,7 +369,7 @@ def test_traced_budget_is_biased_upward_and_candidate_budget_is_not(rule: str, s
 # ----------------------------------------------------------------------------------------------
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def room():
     bs = window_room(points_per_side=10, env_height=32)
     return bs, bs.scene()
@@ -528,7 +488,7 @@ def test_one_pixel_maps_and_one_level(base: str, rule: str) -> None:
         AffinitySampler(make_base(base, c.env), rule="efficient", levels=3)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def closed_box() -> ta.Scene:
     return ta.Scene.from_trimesh(trimesh.creation.box(extents=(2.0, 2.0, 2.0)))
 

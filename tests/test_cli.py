@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import REPO
 from torch_affinity.cli import main
 from torch_affinity.io.exr import write_exr
 
 OUT_KEYS = {"irradiance", "variance", "traced", "candidates", "seconds"}
 SAMPLERS = ["env", "cosine", "mis", "mis-power"]
 RAYS = 32
-REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +110,8 @@ def test_gather_without_mesh(example: Path, tmp_path: Path) -> None:
 
 def test_gather_options(example: Path, tmp_path: Path) -> None:
     out = tmp_path / "o.npz"
-    argv = gather_args(example, out, sampler="mis", rays=8) + ["--sequence", "random", "--mis-fraction", "0.3", "--env-up", "y", "--env-rotate", "45", "--threads", "1"]
+    argv = gather_args(example, out, sampler="mis", rays=8) + [
+        "--sequence", "random", "--mis-fraction", "0.3", "--env-up", "y", "--env-rotate", "45", "--threads", "1"]
     assert main(argv) == 0
     check_output(load(out), 16, rays=8)
 

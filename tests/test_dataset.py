@@ -11,7 +11,7 @@ import trimesh
 
 from torch_affinity import dataset, kernels
 from torch_affinity.cli import main
-from torch_affinity.dataset import Job, View, derive_seed, generate_dataset, load_jobs, regenerate_item, sha256_file
+from torch_affinity.dataset import Job, View, derive_seed, generate_dataset, regenerate_item, sha256_file
 from torch_affinity.io.exr import read_exr, read_exr_header, write_exr
 
 NOISY = (2, 4)
@@ -38,10 +38,7 @@ rays = 8
 """
 
 
-@pytest.fixture(autouse=True)
-def eager_kernels(monkeypatch) -> None:
-    """Run the gather's kernels eagerly: compiling costs seconds."""
-    monkeypatch.setenv(kernels.COMPILE_VARIABLE, "0")
+pytestmark = pytest.mark.usefixtures("eager_kernels")  # compiling costs seconds
 
 
 @pytest.fixture(scope="module")

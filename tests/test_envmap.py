@@ -260,7 +260,8 @@ def test_sampler_on_spun_map_follows_feature() -> None:
     rgb = torch.zeros(H, W, 3)
     rgb[row, col] = 3.0
     env = EnvironmentMap(rgb, rotation_to_world("z", 90.0))
-    rec = EnvironmentSampler(env).sample(torch.rand(2000, 2, generator=torch.Generator().manual_seed(2), dtype=torch.float64), torch.tensor([[1.0, 0, 0]], dtype=torch.float64).expand(2000, 3))
+    u = torch.rand(2000, 2, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    rec = EnvironmentSampler(env).sample(u, torch.tensor([[1.0, 0, 0]], dtype=torch.float64).expand(2000, 3))
     phi = torch.atan2(rec.wi[:, 1], rec.wi[:, 0]) % (2 * math.pi)
     lo, hi = col * 2 * math.pi / W + math.pi / 2, (col + 1) * 2 * math.pi / W + math.pi / 2
     assert bool(((phi >= lo - 1e-9) & (phi <= hi + 1e-9)).all())
@@ -284,7 +285,8 @@ def test_from_exr_round_trip_and_orientation(tmp_path) -> None:
     torch.testing.assert_close(env_y.to_world, rotation_to_world("y"))
     wi = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     assert env_y.eval(wi)[:, 0].tolist() == [10.0, 0.0]
-    rec = EnvironmentSampler(env_y).sample(torch.rand(500, 2, generator=torch.Generator().manual_seed(9), dtype=torch.float64), torch.tensor([[0.0, 1, 0]], dtype=torch.float64).expand(500, 3))
+    u = torch.rand(500, 2, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
+    rec = EnvironmentSampler(env_y).sample(u, torch.tensor([[0.0, 1, 0]], dtype=torch.float64).expand(500, 3))
     assert bool((rec.wi[:, 1] >= math.cos(math.pi / H) - 1e-12).all())
 
     env_r = EnvironmentMap.from_exr(str(path), up="y", rotate_deg=90.0)

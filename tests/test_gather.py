@@ -10,6 +10,7 @@ import torch
 import trimesh
 
 import torch_affinity as ta
+from conftest import half_plane_occluder, pixel_cosine_integral, up_points
 from torch_affinity.scenes import ground_plane, hot_pixel_map
 from torch_affinity.testing import assert_unbiased, detectable_relative_bias
 
@@ -20,20 +21,6 @@ def make_sampler(name: str, env: ta.EnvironmentMap):
     from torch_affinity.cli import make_base_sampler
 
     return make_base_sampler(name, env)
-
-
-def up_points(P: int, z: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
-    pos = torch.zeros(P, 3)
-    pos[:, 2] = z
-    nrm = torch.zeros(P, 3)
-    nrm[:, 2] = 1.0
-    return pos, nrm
-
-
-def pixel_cosine_integral(H: int, W: int, row: int) -> float:
-    """Integral of cos(theta) over one pixel of row ``row`` (upper hemisphere), normal +Z."""
-    t0, t1 = row * math.pi / H, (row + 1) * math.pi / H
-    return (2 * math.pi / W) * (math.sin(t1) ** 2 - math.sin(t0) ** 2) / 2
 
 
 @pytest.mark.parametrize("sequence", ["halton", "random"])
@@ -105,20 +92,6 @@ def test_hot_pixel_unoccluded(name: str) -> None:
     ref = L0 * pixel_cosine_integral(H_HOT, W_HOT, ROW)
     assert torch.isfinite(r.irradiance).all()
     assert_unbiased(r.irradiance, ref, z_max=4.0, what=f"hot pixel {name}")
-
-
-def half_plane_occluder(edge_phi_deg: float, height: float = 1.0) -> trimesh.Trimesh:
-    """A horizontal quad at ``height`` covering the half-plane ``(x, y) . m > 0``, ``m`` at ``edge_phi - 90``.
-
-    Seen from the origin it blocks every upward direction whose phi lies within 90 degrees of
-    ``edge_phi - 90`` and lets through those on the other side of ``edge_phi``.
-    """
-    a = math.radians(edge_phi_deg - 90.0)
-    m = np.array([math.cos(a), math.sin(a), 0.0])
-    e = np.array([-math.sin(a), math.cos(a), 0.0])
-    big = 100.0  # reaches tan(67.5 deg) = 2.4 easily; larger quads lose float32 precision at the edge
-    v = np.array([big * e, big * e + big * m, -big * e + big * m, -big * e]) + np.array([0, 0, height])
-    return trimesh.Trimesh(v, np.array([[0, 1, 2], [0, 2, 3]]), process=False)
 
 
 @pytest.mark.parametrize("name", SAMPLERS)

@@ -36,7 +36,7 @@ def test_failure_in_writer_keeps_old_file_and_removes_temporary(tmp_path) -> Non
             assert os.path.dirname(tmp) == str(tmp_path) and tmp.endswith(".exr")
             with open(tmp, "wb") as fh:
                 fh.write(b"partial")
-            1 / 0
+            raise ZeroDivisionError("writer failed")
     assert seen and not os.path.exists(seen[0])
     assert os.listdir(tmp_path) == ["out.exr"]
     assert path.read_bytes() == b"old"

@@ -15,8 +15,8 @@ import pytest
 import torch
 import trimesh
 
+from conftest import REPO
 from torch_affinity import CosineSampler, EnvironmentMap, EnvironmentSampler, Scene
-from torch_affinity import kernels
 from torch_affinity.camera import PinholeCamera, primary_hits
 from torch_affinity.cli import main
 from torch_affinity.io.exr import read_exr, read_exr_header, write_exr
@@ -24,13 +24,7 @@ from torch_affinity.io.png import PNG_SIGNATURE, write_png
 from torch_affinity.render import Image, image_channels, render, write_image_exr
 from torch_affinity.scenefile import load_scene_file
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(autouse=True)
-def eager_kernels(monkeypatch) -> None:
-    """Run the gather's kernels eagerly: compiling costs seconds (the compiled path is tested in test_kernels)."""
-    monkeypatch.setenv(kernels.COMPILE_VARIABLE, "0")
+pytestmark = pytest.mark.usefixtures("eager_kernels")  # compiling costs seconds
 
 
 def quad(half: float = 1.0, z: float = 0.0, flip: bool = False) -> trimesh.Trimesh:
@@ -443,7 +437,8 @@ BROKEN = [
     (SCENE_TOML + "[extra]\nx = 1\n", ValueError, "unknown section 'extra'"),
     (SCENE_TOML.replace("[camera]", "[camera]\nzoom = 2"), ValueError, "camera: unknown key 'zoom'"),
     (edit("fov = 40\n", ""), ValueError, "camera.fov is missing"),
-    (edit('[camera]\nposition = [0, -6, 2]\nlook_at = [0, 0, 0.5]\nup = [0, 0, 1]\nfov = 40\nwidth = 16\nheight = 12\n', ""), ValueError, "[camera] is missing"),
+    (edit('[camera]\nposition = [0, -6, 2]\nlook_at = [0, 0, 0.5]\nup = [0, 0, 1]\nfov = 40\nwidth = 16\nheight = 12\n', ""),
+     ValueError, "[camera] is missing"),
     (edit("fov = 40", 'fov = "wide"'), ValueError, "camera.fov must be a finite number"),
     (edit("fov = 40", "fov = 180"), ValueError, "camera fov must be in (0, 180)"),
     (edit("fov = 40", "fov = -5"), ValueError, "camera fov must be in (0, 180)"),
@@ -469,9 +464,11 @@ BROKEN = [
     (edit("albedo = [0.2, 0.4, 0.6]", "albedo = [0.2, 0.4]"), ValueError, "mesh[0].albedo must be 3 finite numbers"),
     (edit("albedo = [0.2, 0.4, 0.6]", "color = [0.2, 0.4, 0.6]"), ValueError, "mesh[0]: unknown key 'color'"),
     (edit("radiance = [5.0, 4.0, 3.0]", "radiance = [5.0, -4.0, 3.0]"), ValueError, "mesh[1].radiance must be non-negative"),
-    (edit("radiance = [5.0, 4.0, 3.0]", "radiance = [5.0, 4.0, 3.0]\nalbedo = [0.5, 0.5, 0.5]"), ValueError, "mesh[1].albedo is not allowed on an emitting mesh"),
+    (edit("radiance = [5.0, 4.0, 3.0]", "radiance = [5.0, 4.0, 3.0]\nalbedo = [0.5, 0.5, 0.5]"),
+     ValueError, "mesh[1].albedo is not allowed on an emitting mesh"),
     (edit('[[mesh]]\nfile = "lamp.ply"', '[[mesh]]\nalbedo = [0.5, 0.5, 0.5]'), ValueError, "mesh[1].file is missing"),
-    (edit('[[mesh]]\nfile = "scene.glb"\nalbedo = [0.2, 0.4, 0.6]\n\n[[mesh]]\nfile = "lamp.ply"\nradiance = [5.0, 4.0, 3.0]\n', '[mesh]\nfile = "scene.glb"\n'), ValueError, "mesh must be an array of tables"),
+    (edit('[[mesh]]\nfile = "scene.glb"\nalbedo = [0.2, 0.4, 0.6]\n\n[[mesh]]\nfile = "lamp.ply"\nradiance = [5.0, 4.0, 3.0]\n',
+          '[mesh]\nfile = "scene.glb"\n'), ValueError, "mesh must be an array of tables"),
     (edit('name = "affinity"', 'name = "magic"'), ValueError, "sampler.name must be one of"),
     (edit('base = "env"', 'base = "affinity"'), ValueError, "sampler.base must be one of"),
     (edit("rays = 8", "rays = 0"), ValueError, "sampler.rays must be at least 1"),

@@ -67,13 +67,7 @@ ONE_MINUS = 1.0 - 2.0**-53  # largest float64 below 1
 UNIT_TOL = 1e-6
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """Intra-op threads only slow these medium-sized ops down on a loaded 2-core machine."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")  # intra-op threads only slow these medium-sized ops down
 
 
 # --------------------------------------------------------------------------------------------

@@ -121,7 +121,8 @@ def _run_gather(args: argparse.Namespace) -> int:
         candidates=result.candidates.numpy(),
         seconds=np.float64(result.seconds),
     )
-    print(f"{len(positions)} points, {int(result.traced.sum())} rays traced of {int(result.candidates.sum())} candidates in {result.seconds:.3f} s -> {args.out}")
+    print(f"{len(positions)} points, {int(result.traced.sum())} rays traced of {int(result.candidates.sum())} candidates "
+          f"in {result.seconds:.3f} s -> {args.out}")
     return 0
 
 
@@ -150,7 +151,8 @@ def _run_example(args: argparse.Namespace) -> int:
 
 
 def _add_render(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("render", help="render an image of a scene file", description="Render SCENE.toml to one multi-channel OpenEXR image (and an sRGB PNG preview).")
+    p = sub.add_parser("render", help="render an image of a scene file",
+                       description="Render SCENE.toml to one multi-channel OpenEXR image (and an sRGB PNG preview).")
     p.add_argument("scene", help="scene description file (.toml)")
     p.add_argument("--out", required=True, help="output multi-channel .exr (written atomically)")
     p.add_argument("--png", help="8-bit sRGB preview .png of the rgb channels (written atomically)")
@@ -207,7 +209,8 @@ def _run_render(args: argparse.Namespace) -> int:
 
 def _add_generate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("generate", help="render a training dataset of noisy inputs and targets",
-                       description="Render noisy low-budget images and high-budget targets of every view in JOBS (.toml or .json), resumably, with a manifest.json.")
+                       description="Render noisy low-budget images and high-budget targets of every view in JOBS (.toml or .json), "
+                       "resumably, with a manifest.json.")
     p.add_argument("jobs", help="job file (.toml or .json): scene files and their views")
     p.add_argument("--out", required=True, help="output directory (created; an interrupted run resumes in it)")
     p.add_argument("--noisy", type=int, nargs="+", default=[16, 64], help="candidates per pixel of the noisy inputs (default 16 64)")

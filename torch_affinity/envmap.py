@@ -21,7 +21,12 @@ LUMINANCE_WEIGHTS = (0.2126, 0.7152, 0.0722)
 
 
 def luminance(rgb: torch.Tensor) -> torch.Tensor:
-    """Rec. 709 luminance of (..., 3) linear RGB; returns (...)."""
+    """Rec. 709 luminance of (..., 3) linear RGB; returns (...) in the input's dtype.
+
+    Example:
+        >>> luminance(torch.tensor([[1.0, 1.0, 1.0], [0.0, 1.0, 0.0]], dtype=torch.float64))
+        tensor([1.0000, 0.7152], dtype=torch.float64)
+    """
     w = torch.tensor(LUMINANCE_WEIGHTS, dtype=rgb.dtype, device=rgb.device)
     return rgb @ w
 
@@ -97,7 +102,7 @@ class EnvironmentMap:
         self._flat_rgb = self.radiance.reshape(-1, 3)
 
     @classmethod
-    def from_exr(cls, path: str | os.PathLike, up: str = "z", rotate_deg: float = 0.0) -> "EnvironmentMap":
+    def from_exr(cls, path: str | os.PathLike, up: str = "z", rotate_deg: float = 0.0) -> EnvironmentMap:
         """Load an RGB equirectangular OpenEXR file (see :func:`torch_affinity.io.exr.read_rgb_exr`).
 
         Raises:
@@ -113,7 +118,7 @@ class EnvironmentMap:
             raise ValueError(f"{os.fspath(path)}: {err}") from None
 
     @classmethod
-    def constant(cls, L: float | tuple[float, float, float], height: int = 8, width: int | None = None) -> "EnvironmentMap":
+    def constant(cls, L: float | tuple[float, float, float], height: int = 8, width: int | None = None) -> EnvironmentMap:
         """A map of constant radiance ``L`` (a scalar or an RGB triple)."""
         rgb = torch.tensor(L if isinstance(L, tuple) else (L, L, L), dtype=torch.float32)
         return cls(rgb.expand(height, width or 2 * height, 3).clone())

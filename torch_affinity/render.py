@@ -24,8 +24,8 @@ import torch
 
 from .camera import PinholeCamera, primary_hits
 from .envmap import EnvironmentMap
-from .io.exr import write_exr
 from .gather import gather_irradiance
+from .io.exr import write_exr
 from .scene import DEFAULT_RAY_EPSILON, Scene
 
 DEFAULT_ALBEDO = 0.8

@@ -21,7 +21,12 @@ _MASK32 = 0xFFFFFFFF
 
 
 def hash32(x: torch.Tensor) -> torch.Tensor:
-    """The "lowbias32" integer finaliser (C. Wellons) on int64 tensors holding 32-bit values."""
+    """The "lowbias32" integer finaliser (C. Wellons) on int64 tensors holding 32-bit values; same shape.
+
+    Example:
+        >>> hash32(torch.tensor([0, 1]))
+        tensor([         0, 1753845952])
+    """
     x = x & _MASK32
     x = x ^ (x >> 16)
     x = (x * 0x7FEB352D) & _MASK32
@@ -52,7 +57,16 @@ def hash_uniform(seed: int, stream: int, point: torch.Tensor, counter: torch.Ten
 
 
 def radical_inverse(index: torch.Tensor, base: int) -> torch.Tensor:
-    """Radical inverse (van der Corput) of non-negative int64 ``index`` in ``base``; float64."""
+    """Radical inverse (van der Corput) of non-negative int64 ``index`` in ``base``; float64, same shape.
+
+    The digits of ``index`` in ``base``, mirrored about the radix point.
+
+    Example:
+        >>> radical_inverse(torch.arange(6), 2)
+        tensor([0.0000, 0.5000, 0.2500, 0.7500, 0.1250, 0.6250], dtype=torch.float64)
+        >>> radical_inverse(torch.tensor([1, 2, 3]), 3)
+        tensor([0.3333, 0.6667, 0.1111], dtype=torch.float64)
+    """
     result = torch.zeros(index.shape, dtype=torch.float64)
     scale = 1.0 / base
     i = index.clone()

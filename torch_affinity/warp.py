@@ -22,6 +22,13 @@ def direction_to_spherical(wi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
 
     Returns:
         ``(theta, phi)``, each (...), theta in [0, pi], phi in [0, 2 pi).
+
+    Example:
+        >>> theta, phi = direction_to_spherical(torch.tensor([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]))
+        >>> theta
+        tensor([0.0000, 1.5708])
+        >>> phi  # -Y is at phi = 3 pi / 2
+        tensor([0.0000, 4.7124])
     """
     theta = torch.acos(wi[..., 2].clamp(-1.0, 1.0))
     phi = torch.atan2(wi[..., 1], wi[..., 0])
@@ -32,7 +39,13 @@ def direction_to_spherical(wi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
 
 
 def spherical_to_direction(cos_theta: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
-    """Unit direction from ``cos(theta)`` and ``phi`` (both (...)); returns (..., 3)."""
+    """Unit direction from ``cos(theta)`` and ``phi`` (both (...)); returns (..., 3).
+
+    Example:
+        >>> spherical_to_direction(torch.tensor([0.0, -1.0]), torch.tensor([0.0, 0.0]))
+        tensor([[ 1.,  0.,  0.],
+                [ 0.,  0., -1.]])
+    """
     sin_theta = torch.sqrt((1.0 - cos_theta * cos_theta).clamp_min(0.0))
     return torch.stack((sin_theta * torch.cos(phi), sin_theta * torch.sin(phi), cos_theta), dim=-1)
 
@@ -47,6 +60,11 @@ def square_to_cosine_hemisphere(u: torch.Tensor) -> torch.Tensor:
 
     Returns:
         (..., 3) unit directions with z >= 0; pdf is :func:`cosine_hemisphere_pdf`.
+
+    Example:
+        >>> square_to_cosine_hemisphere(torch.tensor([[0.0, 0.0], [0.75, 0.0]], dtype=torch.float64))
+        tensor([[0.0000, 0.0000, 1.0000],
+                [0.8660, 0.0000, 0.5000]], dtype=torch.float64)
     """
     r = torch.sqrt(u[..., 0])
     phi = TWO_PI * u[..., 1]
@@ -55,7 +73,12 @@ def square_to_cosine_hemisphere(u: torch.Tensor) -> torch.Tensor:
 
 
 def cosine_hemisphere_pdf(cos_theta: torch.Tensor) -> torch.Tensor:
-    """Solid-angle pdf ``max(cos, 0) / pi`` of :func:`square_to_cosine_hemisphere`."""
+    """Solid-angle pdf ``max(cos, 0) / pi`` of :func:`square_to_cosine_hemisphere`; same shape as ``cos_theta``.
+
+    Example:
+        >>> cosine_hemisphere_pdf(torch.tensor([1.0, 0.5, -0.5])) * math.pi
+        tensor([1.0000, 0.5000, 0.0000])
+    """
     return cos_theta.clamp_min(0.0) * (1.0 / math.pi)
 
 
@@ -70,6 +93,12 @@ def coordinate_frame(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
     Returns:
         ``(s, t)``, each (..., 3), with ``s x t = n``.
+
+    Example:
+        >>> n = torch.tensor([[0.0, 0.0, -1.0]])
+        >>> s, t = coordinate_frame(n)
+        >>> torch.linalg.cross(s, t)
+        tensor([[ 0.,  0., -1.]])
     """
     x, y, z = n.unbind(-1)
     sign = torch.where(z >= 0, torch.ones_like(z), -torch.ones_like(z))

@@ -24,6 +24,10 @@ def srgb_encode(linear: np.ndarray) -> np.ndarray:
     """The sRGB transfer curve (IEC 61966-2-1) of linear values in [0, 1]; same shape, float64.
 
     ``12.92 x`` for ``x <= 0.0031308``, else ``1.055 x^(1/2.4) - 0.055``.
+
+    Example:
+        >>> srgb_encode(np.array([0.0, 0.001, 0.18, 1.0])).round(4)
+        array([0.    , 0.0129, 0.4614, 1.    ])
     """
     x = np.asarray(linear, dtype=np.float64)
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.maximum(x, 0.0031308), 1 / 2.4) - 0.055)

@@ -44,8 +44,8 @@ Example:
 
 from .chi2 import (
     Chi2Result,
-    _chi2_sf,
-    _pool_cells,
+    _chi2_sf,  # noqa: F401 (private, imported by the tests)
+    _pool_cells,  # noqa: F401 (private, imported by the tests)
     assert_chi2,
     chi2_sphere_test,
     chi2_verdict,

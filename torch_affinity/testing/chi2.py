@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ._common import F64, f64
+from ._common import F64
 
 __all__ = [
     "Chi2Result",

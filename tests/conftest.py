@@ -1,0 +1,77 @@
+"""Fixtures and closed-form helpers shared by several test modules.
+
+Fixtures (opt in per module with ``pytestmark = pytest.mark.usefixtures(...)``):
+
+- ``eager_kernels``: run the gather's kernels eagerly (``TORCH_AFFINITY_COMPILE=0``); compiling
+  costs seconds and the compiled path is tested in ``test_kernels.py``.
+- ``one_thread``: one intra-op torch thread for a module, restored afterwards (on a loaded 2-core
+  machine two OpenMP threads spin-wait for a busy core and small ops run many times slower).
+
+Helpers (``from conftest import ...``): :func:`up_points`, :func:`pixel_cosine_integral`,
+:func:`half_plane_occluder`, and :data:`REPO`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from torch_affinity import kernels
+
+REPO = Path(__file__).resolve().parents[1]
+"""The repository root (for subprocesses that must import this checkout)."""
+
+HALF_PLANE_SIZE = 100.0
+"""Half the side of :func:`half_plane_occluder`'s quad: reaches tan(67.5 deg) = 2.4 easily; larger
+quads lose float32 precision at the edge."""
+
+
+@pytest.fixture
+def eager_kernels(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Run the gather's kernels eagerly: compiling costs seconds (the compiled path is tested in test_kernels)."""
+    monkeypatch.setenv(kernels.COMPILE_VARIABLE, "0")
+
+
+@pytest.fixture(scope="module")
+def one_thread() -> Iterator[None]:
+    """One intra-op thread for the module (tiny tensors; two threads spin-wait on a loaded machine). Restored."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def up_points(P: int, normal: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> tuple[torch.Tensor, torch.Tensor]:
+    """``P`` shading points at the origin with one unit normal: ``(P, 3)`` float32 positions and normals."""
+    pos = torch.zeros(P, 3)
+    nrm = torch.tensor(normal, dtype=torch.float64)
+    nrm = (nrm / nrm.norm()).to(torch.float32).expand(P, 3).clone()
+    return pos, nrm
+
+
+def pixel_cosine_integral(H: int, W: int, row: int) -> float:
+    """Integral of cos(theta) over one pixel of row ``row`` (upper hemisphere), normal +Z."""
+    t0, t1 = row * math.pi / H, (row + 1) * math.pi / H
+    return (2 * math.pi / W) * (math.sin(t1) ** 2 - math.sin(t0) ** 2) / 2
+
+
+def half_plane_occluder(edge_phi_deg: float, height: float = 1.0) -> trimesh.Trimesh:
+    """A horizontal quad at ``height`` covering ``0 <= (x, y) . m <= 100``, ``|(x, y) . e| <= 100``,
+    ``m`` at azimuth ``edge_phi - 90``, ``e`` at ``edge_phi``.
+
+    Seen from the origin it blocks the upward directions whose phi lies within 90 degrees of
+    ``edge_phi - 90`` and lets through those on the other side of ``edge_phi`` (but for a sliver
+    near the horizon beyond the quad's far edge).
+    """
+    a = math.radians(edge_phi_deg - 90.0)
+    m = np.array([math.cos(a), math.sin(a), 0.0])
+    e = np.array([-math.sin(a), math.cos(a), 0.0])
+    big = HALF_PLANE_SIZE
+    v = np.array([big * e, big * e + big * m, -big * e + big * m, -big * e]) + np.array([0, 0, height])
+    return trimesh.Trimesh(v, np.array([[0, 1, 2], [0, 2, 3]]), process=False)
