@@ -156,7 +156,8 @@ def _add_render(sub: argparse._SubParsersAction) -> None:
     p.add_argument("scene", help="scene description file (.toml)")
     p.add_argument("--out", required=True, help="output multi-channel .exr (written atomically)")
     p.add_argument("--png", help="8-bit sRGB preview .png of the rgb channels (written atomically)")
-    p.add_argument("--exposure", type=float, default=0.0, help="exposure of the preview in stops (default 0)")
+    p.add_argument("--exposure", type=float, default=None,
+                   help="exposure of the preview in stops (default: automatic, the 97th percentile of the mesh pixels' luminance at 75%%)")
     p.add_argument("--rays", type=int, default=None, help="candidates per pixel (overrides [sampler] rays)")
     p.add_argument("--seed", type=int, default=None, help="seed of every random number (overrides [sampler] seed)")
     p.add_argument("--sampler", choices=(*BASE_SAMPLERS, "mis-power", "affinity"), default=None, help="direction sampler (overrides [sampler] name)")
@@ -167,13 +168,13 @@ def _run_render(args: argparse.Namespace) -> int:
     import dataclasses
     import math
 
-    from .io.png import encode_png, to_srgb8, write_bytes_atomic
+    from .io.png import auto_exposure, encode_png, to_srgb8, write_bytes_atomic
     from .render import render, write_image_exr
     from .scenefile import load_scene_file
 
     if args.rays is not None and args.rays < 1:
         raise ValueError(f"--rays must be at least 1, got {args.rays}")
-    if not math.isfinite(args.exposure):
+    if args.exposure is not None and not math.isfinite(args.exposure):
         raise ValueError(f"--exposure must be finite, got {args.exposure}")
     outputs = [args.out] + ([args.png] if args.png else [])
     for path in outputs:
@@ -188,7 +189,8 @@ def _run_render(args: argparse.Namespace) -> int:
         description.scene, description.env, description.camera, settings.build(description.env), settings.rays,
         description.albedo, seed=settings.seed, budget=settings.budget,
     )
-    preview = encode_png(to_srgb8(image.rgb, args.exposure)) if args.png else None  # before anything is written
+    exposure = auto_exposure(image.rgb, image.mask) if args.exposure is None else args.exposure
+    preview = encode_png(to_srgb8(image.rgb, exposure)) if args.png else None  # before anything is written
     try:
         write_image_exr(args.out, image, description.settings(settings))
     except RuntimeError as err:  # the OpenEXR bindings' write errors

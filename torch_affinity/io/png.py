@@ -15,9 +15,68 @@ import zlib
 import numpy as np
 import torch
 
+from ..envmap import LUMINANCE_WEIGHTS
 from .atomic import write_bytes_atomic
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+AUTO_EXPOSURE_PERCENTILE = 97.0
+"""Percentile of the luminance that :func:`auto_exposure` places at :data:`AUTO_EXPOSURE_TARGET`."""
+AUTO_EXPOSURE_TARGET = 0.75
+"""Linear display value (before the sRGB curve; about 0.88 after it) of that percentile."""
+
+
+def auto_exposure(
+    rgb: np.ndarray | torch.Tensor,
+    mask: np.ndarray | torch.Tensor | None = None,
+    percentile: float = AUTO_EXPOSURE_PERCENTILE,
+    target: float = AUTO_EXPOSURE_TARGET,
+) -> float:
+    """The exposure (EV) that shows the ``percentile``-th luminance of the masked pixels at ``target``.
+
+    ``2^EV * L_p = target``, with ``L_p`` the Rec. 709 luminance percentile over the finite pixels
+    where ``mask`` is True (all pixels when ``mask`` is ``None`` or selects none), so the brightest
+    few percent of the surfaces may clip but the rest keeps its shading. The background (the
+    environment map, often with a sun far brighter than any surface) is left out by ``mask``.
+
+    Args:
+        rgb: (H, W, 3) linear radiance, any float dtype.
+        mask: (H, W) bool, the pixels to expose for (e.g. :attr:`torch_affinity.render.Image.mask`).
+        percentile: in (0, 100].
+        target: linear display value in (0, 1].
+
+    Returns:
+        The exposure in stops; 0.0 when no selected pixel has a positive finite luminance.
+
+    Raises:
+        ValueError: a wrong shape, or ``percentile`` / ``target`` out of range.
+
+    Example:
+        >>> rgb = np.full((2, 2, 3), 3.0)
+        >>> auto_exposure(rgb, percentile=97.0, target=0.75)
+        -2.0
+    """
+    if isinstance(rgb, torch.Tensor):
+        rgb = rgb.detach().cpu().numpy()
+    x = np.asarray(rgb, dtype=np.float64)
+    if x.ndim != 3 or x.shape[2] != 3:
+        raise ValueError(f"image must have shape (H, W, 3), got {x.shape}")
+    if not 0.0 < percentile <= 100.0 or not 0.0 < target <= 1.0:
+        raise ValueError(f"percentile must be in (0, 100] and target in (0, 1], got {percentile}, {target}")
+    lum = x @ np.asarray(LUMINANCE_WEIGHTS)
+    if mask is not None:
+        if isinstance(mask, torch.Tensor):
+            mask = mask.detach().cpu().numpy()
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != lum.shape:
+            raise ValueError(f"mask must have shape {lum.shape}, got {mask.shape}")
+        if mask.any():
+            lum = lum[mask]
+    lum = lum[np.isfinite(lum)]
+    if lum.size == 0:
+        return 0.0
+    level = float(np.percentile(lum, percentile))
+    return math.log2(target / level) if level > 0.0 else 0.0
 
 
 def srgb_encode(linear: np.ndarray) -> np.ndarray:
@@ -95,4 +154,14 @@ def write_png(path: str | os.PathLike, rgb: np.ndarray | torch.Tensor, exposure:
     write_bytes_atomic(path, encode_png(to_srgb8(rgb, exposure)))
 
 
-__all__ = ["PNG_SIGNATURE", "encode_png", "srgb_encode", "to_srgb8", "write_bytes_atomic", "write_png"]
+__all__ = [
+    "AUTO_EXPOSURE_PERCENTILE",
+    "AUTO_EXPOSURE_TARGET",
+    "PNG_SIGNATURE",
+    "auto_exposure",
+    "encode_png",
+    "srgb_encode",
+    "to_srgb8",
+    "write_bytes_atomic",
+    "write_png",
+]
