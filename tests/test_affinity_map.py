@@ -1,6 +1,6 @@
 """The affinity map against a plain scalar reference (pure Python loops and dicts).
 
-The reference below is written from DESIGN.md section 3 and the brief, not from the vectorized
+The reference below is written from docs/design.md (Affinity map) and the paper, not from the vectorized
 code: a pyramid of lat-long levels, finest first, heights ``h, h // 2, ...`` (at least 1), widths
 ``2 h``; each pixel holds ``sum(r w)`` and ``sum(w)``; a query takes the first non-empty pixel,
 finest first, ``a_t = min(1, (sum(r w) + prior) / (sum(w) + prior))``, rescales it to

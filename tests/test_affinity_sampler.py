@@ -415,7 +415,7 @@ def test_fewer_traced_rays_for_the_same_variance(base: str, rule: str) -> None:
     else:
         # The paper's map traces ~12% of the rays, and usually wins ~4x in variance x traced
         # rays; but in about one seed in eight a sun ray accepted at a small affinity multiplies
-        # the mean variance by ~10 (DESIGN.md 5: weights 1 / a around a bright source), so only
+        # the mean variance by ~10 (docs/design.md, Cost model: weights 1 / a around a bright source), so only
         # the traced count is asserted for it.
         assert traced_ratio < 0.25, msg
     # Both are estimates of the same irradiances: per-point differences average to zero.

@@ -1,4 +1,4 @@
-"""The command line (DESIGN.md section 6): example files, the gather output contract, bad inputs."""
+"""The command line (docs/design.md, Command-line contract): example files, the gather output contract, bad inputs."""
 
 from __future__ import annotations
 

@@ -149,7 +149,7 @@ def test_background_shows_the_map() -> None:
     assert (image.rgb[background] == expected[background]).all()
     assert image.variance[background].eq(0).all() and image.albedo[background].eq(0).all()
     assert image.candidates[background].eq(0).all() and image.normal[background].eq(0).all()
-    # The centre ray points along forward; its map pixel from the DESIGN.md 1 convention.
+    # The centre ray points along forward; its map pixel from the docs/design.md Conventions.
     w = torch.nn.functional.normalize(forward, dim=0)
     theta, phi = math.acos(w[2]), math.atan2(w[1], w[0]) % (2 * math.pi)
     row, col = int(theta / math.pi * 16), int(phi / (2 * math.pi) * 32)

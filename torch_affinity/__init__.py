@@ -1,7 +1,7 @@
 """torch_affinity: unbiased, low-noise batched irradiance estimates with adaptive importance sampling.
 
-Conventions (world +Z up, lat-long maps with row 0 at +Z) are in DESIGN notes and
-:mod:`torch_affinity.envmap`.
+Conventions (world +Z up, lat-long maps with row 0 at +Z) are in docs/design.md
+(Conventions) and :mod:`torch_affinity.envmap`.
 """
 
 from .envmap import EnvironmentMap, rotation_to_world

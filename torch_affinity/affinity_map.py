@@ -5,7 +5,7 @@ Storage is batched over ``slots`` (the shading points of a tile) in flat tensors
 ``sum(r w)`` and ``sum(w)`` and an int32 epoch per pixel. A pixel whose epoch differs from its
 slot's current epoch is *empty*; :meth:`AffinityMap.clear` starts a new batch for some slots with
 one increment each, no memset. Levels are finest first, heights ``height, height/2, ...``
-(at least 1), widths twice the heights, in the world frame of DESIGN.md section 1.
+(at least 1), widths twice the heights, in the world frame of docs/design.md (Conventions).
 """
 
 from __future__ import annotations

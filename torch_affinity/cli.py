@@ -1,4 +1,4 @@
-"""Command line: ``python -m torch_affinity {gather,example,render,...} ...`` (gather: DESIGN.md section 6)."""
+"""Command line: ``python -m torch_affinity {gather,example,render,...} ...`` (gather: docs/design.md, Command-line contract)."""
 
 from __future__ import annotations
 

@@ -35,7 +35,7 @@ def rotation_to_world(up: str = "z", rotate_deg: float = 0.0) -> torch.Tensor:
     """Rotation taking map-frame directions to world directions.
 
     Args:
-        up: the world axis the map's top row faces: ``"z"`` (our convention, DESIGN.md 1)
+        up: the world axis the map's top row faces: ``"z"`` (our convention, docs/design.md Conventions)
             or ``"y"`` (maps authored for +Y-up scenes, e.g. glTF; map +X stays world +X and
             map +Y becomes world -Z).
         rotate_deg: rotation of the map about its own up axis, applied first, in degrees

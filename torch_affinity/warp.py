@@ -1,6 +1,6 @@
 """Stateless warps between the unit square, the sphere and local frames.
 
-Conventions (DESIGN.md section 1): world up is +Z; a direction is
+Conventions (docs/design.md, Conventions): world up is +Z; a direction is
 ``omega = (sin t cos p, sin t sin p, cos t)`` with ``t`` (theta) in [0, pi] from +Z
 and ``p`` (phi) in [0, 2 pi) from +X towards +Y. pdfs are with respect to solid angle.
 """
