@@ -1,6 +1,6 @@
 """The affinity map against a plain scalar reference (pure Python loops and dicts).
 
-The reference below is written from DESIGN.md section 3 and the brief, not from the vectorized
+The reference below is written from docs/design.md (Affinity map) and the paper, not from the vectorized
 code: a pyramid of lat-long levels, finest first, heights ``h, h // 2, ...`` (at least 1), widths
 ``2 h``; each pixel holds ``sum(r w)`` and ``sum(w)``; a query takes the first non-empty pixel,
 finest first, ``a_t = min(1, (sum(r w) + prior) / (sum(w) + prior))``, rescales it to
@@ -21,13 +21,7 @@ from torch_affinity.affinity_map import MIN_AFFINITY, AffinityMap, level_heights
 TOL = 1e-12
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """One intra-op thread (tiny tensors; two threads spin-wait on a loaded machine). Restored."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tiny tensors; two threads spin-wait on a loaded machine
 
 
 class ReferenceMap:

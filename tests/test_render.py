@@ -15,15 +15,14 @@ import pytest
 import torch
 import trimesh
 
+from conftest import REPO
 from torch_affinity import CosineSampler, EnvironmentMap, EnvironmentSampler, Scene
 from torch_affinity.camera import PinholeCamera, primary_hits
 from torch_affinity.cli import main
-from torch_affinity.exr import read_exr, read_exr_header, write_exr
-from torch_affinity.png import PNG_SIGNATURE, write_png
+from torch_affinity.io.exr import read_exr, read_exr_header, write_exr
+from torch_affinity.io.png import PNG_SIGNATURE, write_png
 from torch_affinity.render import Image, image_channels, render, write_image_exr
 from torch_affinity.scenefile import load_scene_file
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def quad(half: float = 1.0, z: float = 0.0, flip: bool = False) -> trimesh.Trimesh:
@@ -148,7 +147,7 @@ def test_background_shows_the_map() -> None:
     assert (image.rgb[background] == expected[background]).all()
     assert image.variance[background].eq(0).all() and image.albedo[background].eq(0).all()
     assert image.candidates[background].eq(0).all() and image.normal[background].eq(0).all()
-    # The centre ray points along forward; its map pixel from the DESIGN.md 1 convention.
+    # The centre ray points along forward; its map pixel from the docs/design.md Conventions.
     w = torch.nn.functional.normalize(forward, dim=0)
     theta, phi = math.acos(w[2]), math.atan2(w[1], w[0]) % (2 * math.pi)
     row, col = int(theta / math.pi * 16), int(phi / (2 * math.pi) * 32)
@@ -436,7 +435,8 @@ BROKEN = [
     (SCENE_TOML + "[extra]\nx = 1\n", ValueError, "unknown section 'extra'"),
     (SCENE_TOML.replace("[camera]", "[camera]\nzoom = 2"), ValueError, "camera: unknown key 'zoom'"),
     (edit("fov = 40\n", ""), ValueError, "camera.fov is missing"),
-    (edit('[camera]\nposition = [0, -6, 2]\nlook_at = [0, 0, 0.5]\nup = [0, 0, 1]\nfov = 40\nwidth = 16\nheight = 12\n', ""), ValueError, "[camera] is missing"),
+    (edit('[camera]\nposition = [0, -6, 2]\nlook_at = [0, 0, 0.5]\nup = [0, 0, 1]\nfov = 40\nwidth = 16\nheight = 12\n', ""),
+     ValueError, "[camera] is missing"),
     (edit("fov = 40", 'fov = "wide"'), ValueError, "camera.fov must be a finite number"),
     (edit("fov = 40", "fov = 180"), ValueError, "camera fov must be in (0, 180)"),
     (edit("fov = 40", "fov = -5"), ValueError, "camera fov must be in (0, 180)"),
@@ -462,9 +462,11 @@ BROKEN = [
     (edit("albedo = [0.2, 0.4, 0.6]", "albedo = [0.2, 0.4]"), ValueError, "mesh[0].albedo must be 3 finite numbers"),
     (edit("albedo = [0.2, 0.4, 0.6]", "color = [0.2, 0.4, 0.6]"), ValueError, "mesh[0]: unknown key 'color'"),
     (edit("radiance = [5.0, 4.0, 3.0]", "radiance = [5.0, -4.0, 3.0]"), ValueError, "mesh[1].radiance must be non-negative"),
-    (edit("radiance = [5.0, 4.0, 3.0]", "radiance = [5.0, 4.0, 3.0]\nalbedo = [0.5, 0.5, 0.5]"), ValueError, "mesh[1].albedo is not allowed on an emitting mesh"),
+    (edit("radiance = [5.0, 4.0, 3.0]", "radiance = [5.0, 4.0, 3.0]\nalbedo = [0.5, 0.5, 0.5]"),
+     ValueError, "mesh[1].albedo is not allowed on an emitting mesh"),
     (edit('[[mesh]]\nfile = "lamp.ply"', '[[mesh]]\nalbedo = [0.5, 0.5, 0.5]'), ValueError, "mesh[1].file is missing"),
-    (edit('[[mesh]]\nfile = "scene.glb"\nalbedo = [0.2, 0.4, 0.6]\n\n[[mesh]]\nfile = "lamp.ply"\nradiance = [5.0, 4.0, 3.0]\n', '[mesh]\nfile = "scene.glb"\n'), ValueError, "mesh must be an array of tables"),
+    (edit('[[mesh]]\nfile = "scene.glb"\nalbedo = [0.2, 0.4, 0.6]\n\n[[mesh]]\nfile = "lamp.ply"\nradiance = [5.0, 4.0, 3.0]\n',
+          '[mesh]\nfile = "scene.glb"\n'), ValueError, "mesh must be an array of tables"),
     (edit('name = "affinity"', 'name = "magic"'), ValueError, "sampler.name must be one of"),
     (edit('base = "env"', 'base = "affinity"'), ValueError, "sampler.base must be one of"),
     (edit("rays = 8", "rays = 0"), ValueError, "sampler.rays must be at least 1"),
@@ -552,12 +554,12 @@ def test_cli_failures_leave_no_output(assets: Path, tmp_path: Path, capsys, monk
     assert "scene file not found" in run_fails(["render", str(tmp_path / "none.toml"), "--out", str(out)], capsys)
     assert "same file" in run_fails(["render", str(good), "--out", str(out), "--png", str(out)], capsys)
     # A failure writing the preview takes the image with it.
-    import torch_affinity.png
+    import torch_affinity.io.png
 
     def fail(path, data):
         raise OSError(f"disk full: {path}")
 
-    monkeypatch.setattr(torch_affinity.png, "write_bytes_atomic", fail)
+    monkeypatch.setattr(torch_affinity.io.png, "write_bytes_atomic", fail)
     assert "disk full" in run_fails(["render", str(good), "--out", str(out), "--png", str(tmp_path / "p.png")], capsys)
     assert os.listdir(tmp_path) == []
 

@@ -1,11 +1,10 @@
-"""Command line: ``python -m torch_affinity {gather,example,render,...} ...`` (gather: DESIGN.md section 6)."""
+"""Command line: ``python -m torch_affinity {gather,example,render,...} ...`` (gather: docs/design.md, Command-line contract)."""
 
 from __future__ import annotations
 
 import argparse
 import os
 import sys
-import tempfile
 import zipfile
 
 import numpy as np
@@ -13,6 +12,7 @@ import torch
 
 from .envmap import EnvironmentMap
 from .gather import check_points, gather_irradiance
+from .io.atomic import atomic_path
 from .samplers import AffinitySampler, CosineSampler, EnvironmentSampler, MixtureSampler, PowerMISSampler
 from .scene import DEFAULT_RAY_EPSILON, Scene
 
@@ -58,20 +58,9 @@ def load_points(path: str) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def save_npz_atomic(path: str, **arrays: np.ndarray) -> None:
-    """Write an ``.npz`` to a temporary file beside ``path`` and rename it into place."""
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write an ``.npz`` atomically (:func:`torch_affinity.io.atomic.atomic_path`)."""
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, **arrays)
 
 
 def _add_gather(sub: argparse._SubParsersAction) -> None:
@@ -132,7 +121,8 @@ def _run_gather(args: argparse.Namespace) -> int:
         candidates=result.candidates.numpy(),
         seconds=np.float64(result.seconds),
     )
-    print(f"{len(positions)} points, {int(result.traced.sum())} rays traced of {int(result.candidates.sum())} candidates in {result.seconds:.3f} s -> {args.out}")
+    print(f"{len(positions)} points, {int(result.traced.sum())} rays traced of {int(result.candidates.sum())} candidates "
+          f"in {result.seconds:.3f} s -> {args.out}")
     return 0
 
 
@@ -148,7 +138,7 @@ def _add_example(sub: argparse._SubParsersAction) -> None:
 def _run_example(args: argparse.Namespace) -> int:
     import trimesh
 
-    from .exr import write_exr
+    from .io.exr import write_exr
     from .scenes import BUILTIN_SCENES
 
     built = BUILTIN_SCENES[args.scene](points_per_side=args.points_per_side)
@@ -161,11 +151,13 @@ def _run_example(args: argparse.Namespace) -> int:
 
 
 def _add_render(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("render", help="render an image of a scene file", description="Render SCENE.toml to one multi-channel OpenEXR image (and an sRGB PNG preview).")
+    p = sub.add_parser("render", help="render an image of a scene file",
+                       description="Render SCENE.toml to one multi-channel OpenEXR image (and an sRGB PNG preview).")
     p.add_argument("scene", help="scene description file (.toml)")
     p.add_argument("--out", required=True, help="output multi-channel .exr (written atomically)")
     p.add_argument("--png", help="8-bit sRGB preview .png of the rgb channels (written atomically)")
-    p.add_argument("--exposure", type=float, default=0.0, help="exposure of the preview in stops (default 0)")
+    p.add_argument("--exposure", type=float, default=None,
+                   help="exposure of the preview in stops (default: automatic, the 97th percentile of the mesh pixels' luminance at 75%%)")
     p.add_argument("--rays", type=int, default=None, help="candidates per pixel (overrides [sampler] rays)")
     p.add_argument("--seed", type=int, default=None, help="seed of every random number (overrides [sampler] seed)")
     p.add_argument("--sampler", choices=(*BASE_SAMPLERS, "mis-power", "affinity"), default=None, help="direction sampler (overrides [sampler] name)")
@@ -176,13 +168,13 @@ def _run_render(args: argparse.Namespace) -> int:
     import dataclasses
     import math
 
-    from .png import encode_png, to_srgb8, write_bytes_atomic
+    from .io.png import auto_exposure, encode_png, to_srgb8, write_bytes_atomic
     from .render import render, write_image_exr
     from .scenefile import load_scene_file
 
     if args.rays is not None and args.rays < 1:
         raise ValueError(f"--rays must be at least 1, got {args.rays}")
-    if not math.isfinite(args.exposure):
+    if args.exposure is not None and not math.isfinite(args.exposure):
         raise ValueError(f"--exposure must be finite, got {args.exposure}")
     outputs = [args.out] + ([args.png] if args.png else [])
     for path in outputs:
@@ -197,7 +189,8 @@ def _run_render(args: argparse.Namespace) -> int:
         description.scene, description.env, description.camera, settings.build(description.env), settings.rays,
         description.albedo, seed=settings.seed, budget=settings.budget,
     )
-    preview = encode_png(to_srgb8(image.rgb, args.exposure)) if args.png else None  # before anything is written
+    exposure = auto_exposure(image.rgb, image.mask) if args.exposure is None else args.exposure
+    preview = encode_png(to_srgb8(image.rgb, exposure)) if args.png else None  # before anything is written
     try:
         write_image_exr(args.out, image, description.settings(settings))
     except RuntimeError as err:  # the OpenEXR bindings' write errors
@@ -218,7 +211,8 @@ def _run_render(args: argparse.Namespace) -> int:
 
 def _add_generate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("generate", help="render a training dataset of noisy inputs and targets",
-                       description="Render noisy low-budget images and high-budget targets of every view in JOBS (.toml or .json), resumably, with a manifest.json.")
+                       description="Render noisy low-budget images and high-budget targets of every view in JOBS (.toml or .json), "
+                       "resumably, with a manifest.json.")
     p.add_argument("jobs", help="job file (.toml or .json): scene files and their views")
     p.add_argument("--out", required=True, help="output directory (created; an interrupted run resumes in it)")
     p.add_argument("--noisy", type=int, nargs="+", default=[16, 64], help="candidates per pixel of the noisy inputs (default 16 64)")

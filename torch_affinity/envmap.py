@@ -21,7 +21,12 @@ LUMINANCE_WEIGHTS = (0.2126, 0.7152, 0.0722)
 
 
 def luminance(rgb: torch.Tensor) -> torch.Tensor:
-    """Rec. 709 luminance of (..., 3) linear RGB; returns (...)."""
+    """Rec. 709 luminance of (..., 3) linear RGB; returns (...) in the input's dtype.
+
+    Example:
+        >>> luminance(torch.tensor([[1.0, 1.0, 1.0], [0.0, 1.0, 0.0]], dtype=torch.float64))
+        tensor([1.0000, 0.7152], dtype=torch.float64)
+    """
     w = torch.tensor(LUMINANCE_WEIGHTS, dtype=rgb.dtype, device=rgb.device)
     return rgb @ w
 
@@ -30,7 +35,7 @@ def rotation_to_world(up: str = "z", rotate_deg: float = 0.0) -> torch.Tensor:
     """Rotation taking map-frame directions to world directions.
 
     Args:
-        up: the world axis the map's top row faces: ``"z"`` (our convention, DESIGN.md 1)
+        up: the world axis the map's top row faces: ``"z"`` (our convention, docs/design.md Conventions)
             or ``"y"`` (maps authored for +Y-up scenes, e.g. glTF; map +X stays world +X and
             map +Y becomes world -Z).
         rotate_deg: rotation of the map about its own up axis, applied first, in degrees
@@ -97,14 +102,14 @@ class EnvironmentMap:
         self._flat_rgb = self.radiance.reshape(-1, 3)
 
     @classmethod
-    def from_exr(cls, path: str | os.PathLike, up: str = "z", rotate_deg: float = 0.0) -> "EnvironmentMap":
-        """Load an RGB equirectangular OpenEXR file (see :func:`torch_affinity.exr.read_rgb_exr`).
+    def from_exr(cls, path: str | os.PathLike, up: str = "z", rotate_deg: float = 0.0) -> EnvironmentMap:
+        """Load an RGB equirectangular OpenEXR file (see :func:`torch_affinity.io.exr.read_rgb_exr`).
 
         Raises:
             FileNotFoundError: the file does not exist.
             ValueError: not an RGB EXR, or bad radiance (naming the first bad pixel).
         """
-        from .exr import read_rgb_exr
+        from .io.exr import read_rgb_exr
 
         rgb = read_rgb_exr(path)
         try:
@@ -113,7 +118,7 @@ class EnvironmentMap:
             raise ValueError(f"{os.fspath(path)}: {err}") from None
 
     @classmethod
-    def constant(cls, L: float | tuple[float, float, float], height: int = 8, width: int | None = None) -> "EnvironmentMap":
+    def constant(cls, L: float | tuple[float, float, float], height: int = 8, width: int | None = None) -> EnvironmentMap:
         """A map of constant radiance ``L`` (a scalar or an RGB triple)."""
         rgb = torch.tensor(L if isinstance(L, tuple) else (L, L, L), dtype=torch.float32)
         return cls(rgb.expand(height, width or 2 * height, 3).clone())

@@ -91,7 +91,7 @@ class Moments:
         self.sum_sq[rows] += s2
 
     @classmethod
-    def from_sums(cls, count, shift, sum_, sum_sq) -> "Moments":
+    def from_sums(cls, count, shift, sum_, sum_sq) -> Moments:
         """Moments from the native engine's (P,) int64 counts and (P, 3) float64 sums (numpy)."""
         m = cls(0)
         m.count, m.shift, m.sum, m.sum_sq = (torch.from_numpy(a) for a in (count, shift, sum_, sum_sq))
@@ -131,7 +131,9 @@ def traced_directions(wi: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(np.take(wi.numpy(), idx.numpy(), axis=0).astype(np.float32, copy=False))
 
 
-def shade(scene: Scene | None, idx: torch.Tensor, origins: torch.Tensor, directions: torch.Tensor, Le: torch.Tensor, weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def shade(
+    scene: Scene | None, idx: torch.Tensor, origins: torch.Tensor, directions: torch.Tensor, Le: torch.Tensor, weight: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Trace rays ``idx`` and fold their visibility into radiance and weight: value = ``L * w``.
 
     Updates ``Le`` (emitting occluders) or ``weight`` (black ones) in place and returns both:

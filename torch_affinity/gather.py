@@ -154,11 +154,15 @@ def gather_irradiance(
         raise ValueError(f"the native engine cannot run {type(sampler).__name__} (multi-ray, user-defined sampler or rating): use engine='torch'")
     if engine != "torch" and runs_natively:
         origins = offset_origins(positions, normals, ray_epsilon)
-        sums = native.run(scene, normals, origins, sampler, goal, cap, traced_budget=traced_budget, seed=seed, sequence=sequence, threads=threads, group_size=group_size)
+        sums = native.run(
+            scene, normals, origins, sampler, goal, cap, traced_budget=traced_budget, seed=seed, sequence=sequence, threads=threads, group_size=group_size
+        )
         mean, var = Moments.from_sums(sums.count, sums.shift, sums.sum1, sums.sum2).mean_and_variance()
         return GatherResult(mean, var, torch.from_numpy(sums.traced), torch.from_numpy(sums.count), time.perf_counter() - start_time)
     if isinstance(sampler, AffinitySampler) or traced_budget or isinstance(rays, torch.Tensor):
-        result = gather_rounds(scene, positions, normals, sampler, goal, budget=budget, max_candidates=max_candidates, seed=seed, sequence=sequence, ray_epsilon=ray_epsilon)
+        result = gather_rounds(
+            scene, positions, normals, sampler, goal, budget=budget, max_candidates=max_candidates, seed=seed, sequence=sequence, ray_epsilon=ray_epsilon
+        )
     else:
         result = gather_tiles(scene, positions, normals, sampler, int(rays), seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, tile_rays=tile_rays)
     result.seconds = time.perf_counter() - start_time

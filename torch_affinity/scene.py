@@ -106,7 +106,7 @@ class Scene:
     @classmethod
     def from_trimesh(
         cls, geometry: trimesh.Trimesh | trimesh.Scene | list[trimesh.Trimesh], radiance: np.ndarray | None = None, threads: int | None = None
-    ) -> "Scene":
+    ) -> Scene:
         """Merge one mesh, a list of meshes, or a trimesh scene (transforms applied).
 
         ``radiance`` gives one RGB triple per mesh, in the order of the list or of the scene's
@@ -128,7 +128,7 @@ class Scene:
         return cls(vertices, faces, ids, radiance, threads)
 
     @classmethod
-    def from_file(cls, path: str | os.PathLike, radiance: np.ndarray | None = None, threads: int | None = None) -> "Scene":
+    def from_file(cls, path: str | os.PathLike, radiance: np.ndarray | None = None, threads: int | None = None) -> Scene:
         """Load a ``.ply``, ``.obj``, ``.glb`` (or any trimesh format) file; a multi-part scene is merged.
 
         Raises:

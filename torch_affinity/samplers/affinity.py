@@ -34,7 +34,7 @@ Two acceptance rules:
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 

@@ -123,7 +123,7 @@ class Distribution2D:
     total: float
 
     @classmethod
-    def from_mass(cls, mass: torch.Tensor) -> "Distribution2D":
+    def from_mass(cls, mass: torch.Tensor) -> Distribution2D:
         """Tables of the non-negative (H, W) float64 ``mass`` (uniform when it is all zero)."""
         mass = mass.to(torch.float64)
         H, W = mass.shape

@@ -11,13 +11,14 @@ from ..warp import TWO_PI
 from .distribution import Distribution2D
 from .record import DirectionSample
 
-
 INSIDE = 1.0 - 2.0**-32
 """Largest offset inside a pixel: a direction at offset 1 would round onto the next pixel's edge.
 Moves at most 2^-32 of a pixel's probability by less than its width: no measurable bias."""
 
 
-def _choose_pixels(u: torch.Tensor, dist: Distribution2D, cos_edges: torch.Tensor, pixel_pdf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def _choose_pixels(
+    u: torch.Tensor, dist: Distribution2D, cos_edges: torch.Tensor, pixel_pdf: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Invert the marginal and the chosen row's conditional CDF; place the point in the pixel.
 
     Args:

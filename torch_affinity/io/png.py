@@ -7,23 +7,86 @@ non-interlaced, every scanline with filter type 0 (None).
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import struct
-import tempfile
 import zlib
 
 import numpy as np
 import torch
 
+from ..envmap import LUMINANCE_WEIGHTS
+from .atomic import write_bytes_atomic
+
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+AUTO_EXPOSURE_PERCENTILE = 97.0
+"""Percentile of the luminance that :func:`auto_exposure` places at :data:`AUTO_EXPOSURE_TARGET`."""
+AUTO_EXPOSURE_TARGET = 0.75
+"""Linear display value (before the sRGB curve; about 0.88 after it) of that percentile."""
+
+
+def auto_exposure(
+    rgb: np.ndarray | torch.Tensor,
+    mask: np.ndarray | torch.Tensor | None = None,
+    percentile: float = AUTO_EXPOSURE_PERCENTILE,
+    target: float = AUTO_EXPOSURE_TARGET,
+) -> float:
+    """The exposure (EV) that shows the ``percentile``-th luminance of the masked pixels at ``target``.
+
+    ``2^EV * L_p = target``, with ``L_p`` the Rec. 709 luminance percentile over the finite pixels
+    where ``mask`` is True (all pixels when ``mask`` is ``None`` or selects none), so the brightest
+    few percent of the surfaces may clip but the rest keeps its shading. The background (the
+    environment map, often with a sun far brighter than any surface) is left out by ``mask``.
+
+    Args:
+        rgb: (H, W, 3) linear radiance, any float dtype.
+        mask: (H, W) bool, the pixels to expose for (e.g. :attr:`torch_affinity.render.Image.mask`).
+        percentile: in (0, 100].
+        target: linear display value in (0, 1].
+
+    Returns:
+        The exposure in stops; 0.0 when no selected pixel has a positive finite luminance.
+
+    Raises:
+        ValueError: a wrong shape, or ``percentile`` / ``target`` out of range.
+
+    Example:
+        >>> rgb = np.full((2, 2, 3), 3.0)
+        >>> auto_exposure(rgb, percentile=97.0, target=0.75)
+        -2.0
+    """
+    if isinstance(rgb, torch.Tensor):
+        rgb = rgb.detach().cpu().numpy()
+    x = np.asarray(rgb, dtype=np.float64)
+    if x.ndim != 3 or x.shape[2] != 3:
+        raise ValueError(f"image must have shape (H, W, 3), got {x.shape}")
+    if not 0.0 < percentile <= 100.0 or not 0.0 < target <= 1.0:
+        raise ValueError(f"percentile must be in (0, 100] and target in (0, 1], got {percentile}, {target}")
+    lum = x @ np.asarray(LUMINANCE_WEIGHTS)
+    if mask is not None:
+        if isinstance(mask, torch.Tensor):
+            mask = mask.detach().cpu().numpy()
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != lum.shape:
+            raise ValueError(f"mask must have shape {lum.shape}, got {mask.shape}")
+        if mask.any():
+            lum = lum[mask]
+    lum = lum[np.isfinite(lum)]
+    if lum.size == 0:
+        return 0.0
+    level = float(np.percentile(lum, percentile))
+    return math.log2(target / level) if level > 0.0 else 0.0
 
 
 def srgb_encode(linear: np.ndarray) -> np.ndarray:
     """The sRGB transfer curve (IEC 61966-2-1) of linear values in [0, 1]; same shape, float64.
 
     ``12.92 x`` for ``x <= 0.0031308``, else ``1.055 x^(1/2.4) - 0.055``.
+
+    Example:
+        >>> srgb_encode(np.array([0.0, 0.001, 0.18, 1.0])).round(4)
+        array([0.    , 0.0129, 0.4614, 1.    ])
     """
     x = np.asarray(linear, dtype=np.float64)
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.maximum(x, 0.0031308), 1 / 2.4) - 0.055)
@@ -76,26 +139,6 @@ def encode_png(pixels: np.ndarray) -> bytes:
     return PNG_SIGNATURE + _chunk(b"IHDR", header) + _chunk(b"IDAT", zlib.compress(rows.tobytes(), 6)) + _chunk(b"IEND", b"")
 
 
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to a temporary file beside ``path``, then ``os.replace`` it into place.
-
-    On failure the temporary file is removed and an existing ``path`` is left as it was.
-    """
-    path = os.fspath(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.tmp-", dir=os.path.dirname(os.path.abspath(path)))
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(tmp)
-        raise
-
-
 def write_png(path: str | os.PathLike, rgb: np.ndarray | torch.Tensor, exposure: float = 0.0) -> None:
     """Write an sRGB 8-bit preview of linear RGB (see :func:`to_srgb8`) as a PNG, atomically.
 
@@ -111,4 +154,14 @@ def write_png(path: str | os.PathLike, rgb: np.ndarray | torch.Tensor, exposure:
     write_bytes_atomic(path, encode_png(to_srgb8(rgb, exposure)))
 
 
-__all__ = ["PNG_SIGNATURE", "encode_png", "srgb_encode", "to_srgb8", "write_bytes_atomic", "write_png"]
+__all__ = [
+    "AUTO_EXPOSURE_PERCENTILE",
+    "AUTO_EXPOSURE_TARGET",
+    "PNG_SIGNATURE",
+    "auto_exposure",
+    "encode_png",
+    "srgb_encode",
+    "to_srgb8",
+    "write_bytes_atomic",
+    "write_png",
+]
