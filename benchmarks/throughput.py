@@ -1,18 +1,24 @@
-"""Throughput of the gather against raw Embree occlusion queries, and where the gather's time goes.
+"""Throughput of the native engine against raw Embree, where a candidate's time goes, thread
+scaling, the torch reference's speed, and the start-up a new process pays.
 
     python benchmarks/throughput.py [--points-per-side 32] [--rays 1024] [--repeat 5] [--json PATH]
 
-On ``sphere_shadow`` (5122 triangles: an icosphere over a two-triangle ground) it measures, in one
-run and as the best of ``--repeat`` timings each (the machine may be shared; ratios within one run
-are what to compare):
+On ``sphere_shadow`` (5122 triangles: an icosphere over a two-triangle ground), in one run and as
+the best of ``--repeat`` interleaved timings (the machine may be shared; compare ratios within
+one run, and read the load average printed with them):
 
-(a) raw embreex OCCLUDED queries on precomputed rays, the same offset origins and directions the
-    gather traces: one thread (``scene._embree.run``) and the Scene's thread pool;
-(b) a full ``gather_irradiance`` with the environment sampler, and the ratio (b) / (a, pool);
-(c) the cost of drawing one candidate (sequence + ``sampler.sample``) relative to tracing one ray.
-
-It then times the gather's stages one by one on the same tiles (sequence, sampling, compaction,
-trace, accumulation), checking that the staged run reproduces the gather's estimate exactly.
+(a) raw embreex OCCLUDED queries on the environment gather's own traced rays: one thread and
+    the Scene's thread pool;
+(b) ``gather_irradiance`` with the environment sampler on the native engine (2 threads), and its
+    traced-ray rate over (a, pool);
+(c) per candidate, on one thread: the fused draw pass (numbers, base sample, support test, and
+    for the affinity sampler acceptance and roulette; appending kept rays), the update pass
+    (moments; the rule's maps and statistics), the trace, each in ns and as a fraction of a
+    traced ray of (a, one thread). "accept + roulette" and "rule update" are the affinity
+    sampler's passes minus the base sampler's per candidate;
+(d) thread scaling 1 -> 2 of the affinity gather, and the torch engine's time on the same work;
+(e) a new process: import, first gather (loads the compiled engine from Numba's cache, or
+    compiles it on the first run on a machine), second gather.
 """
 
 from __future__ import annotations
@@ -20,173 +26,169 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import time
 
-import numpy as np
 import torch
 
-from torch_affinity import EnvironmentSampler, gather_irradiance
-from torch_affinity.estimator import Moments as _Moments
-from torch_affinity.estimator import shade, traced_directions, traced_origins, traced_rays
+import torch_affinity as ta
 from torch_affinity.gather import check_points
-from torch_affinity.scene import DEFAULT_RAY_EPSILON, offset_origins
+from torch_affinity.native import engine as native
+from torch_affinity.scene import offset_origins
 from torch_affinity.scenes import sphere_shadow
-from torch_affinity.sequences import make_sequence
 
 
-def best_of(repeat: int, fn) -> tuple[float, object]:
-    """Smallest wall time of ``repeat`` calls of ``fn`` and the last result."""
-    times, result = [], None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        result = fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), result
+def traced_rays(scene, pos, nrm, sampler, rays: int):
+    """The origins and directions the environment gather traces (float32 numpy), from its torch engine."""
+    pos, nrm = check_points(pos, nrm)
+    P = len(pos)
+    u = ta.HaltonSequence(2, 0).sample(torch.arange(P), torch.zeros(P, dtype=torch.int64), rays).reshape(-1, 2)
+    rec = sampler.sample(u, nrm.repeat_interleave(rays, 0))
+    keep = rec.weight > 0
+    o = offset_origins(pos, nrm).repeat_interleave(rays, 0)[keep].contiguous().numpy()
+    d = rec.wi[keep].to(torch.float32).contiguous().numpy()
+    return o, d
 
 
-class StagedGather:
-    """The gather's tile loop (:func:`~torch_affinity.gather.gather_irradiance`), stage by stage.
-
-    Stage times are summed over tiles; :meth:`run` returns the estimate so it can be compared
-    with the real gather's.
-    """
-
-    STAGES = ("sequence", "sampling", "compaction", "trace", "accumulation")
-
-    def __init__(self, scene, positions, normals, sampler, rays: int, tile_rays: int = 1 << 20) -> None:
-        self.scene, self.sampler, self.M = scene, sampler, rays
-        self.positions, self.normals = check_points(positions, normals)
-        self.origins = offset_origins(self.positions, self.normals, DEFAULT_RAY_EPSILON)
-        self.tile = max(1, tile_rays // (rays * sampler.rays_per_candidate))
-
-    def run(self) -> tuple[dict[str, float], torch.Tensor, torch.Tensor]:
-        """One staged gather: ``(seconds per stage, irradiance (P, 3), traced (P,))``."""
-        P, M, S, sampler = self.positions.shape[0], self.M, self.sampler.rays_per_candidate, self.sampler
-        seconds = dict.fromkeys(self.STAGES, 0.0)
-        seq = make_sequence("halton", sampler.dims, 0)
-        moments, traced = _Moments(P), torch.zeros(P, dtype=torch.int64)
-
-        def timed(stage, fn, *args):
-            t0 = time.perf_counter()
-            out = fn(*args)
-            seconds[stage] += time.perf_counter() - t0
-            return out
-
-        for p0 in range(0, P, self.tile):
-            rows = torch.arange(p0, min(P, p0 + self.tile))
-            R = len(rows)
-            u = timed("sequence", lambda: seq.sample(rows, torch.zeros_like(rows), M).reshape(-1, sampler.dims))  # noqa: B023 (timed calls it now)
-            rec = timed("sampling", lambda: sampler.sample(u, self.normals[rows, None].expand(R, M, 3).reshape(-1, 3)))  # noqa: B023 (timed calls it now)
-            idx, counts = timed("compaction", traced_rays, rec.weight, R)
-            o, d = timed("compaction", lambda: (traced_origins(self.origins[rows], counts), traced_directions(rec.wi, idx)))  # noqa: B023 (timed calls it now)
-            Le, weight = timed("trace", shade, self.scene, idx, o, d, rec.Le, rec.weight)
-            timed("accumulation", moments.add, rows, Le.view(R, M, S, 3), weight.view(R, M, S))
-            traced[rows] = counts
-        return seconds, moments.mean_and_variance()[0], traced
+def parts(scene, pos, nrm, sampler, rays: int, threads: int) -> dict:
+    """Seconds in the draw, trace and update passes of one native gather."""
+    p, n = check_points(pos, nrm)
+    goal = torch.full((len(p),), rays, dtype=torch.int64)
+    timings: dict = {}
+    native.run(
+        scene, n, offset_origins(p, n), sampler, goal, 64 * goal, traced_budget=False, seed=0, sequence="halton", threads=threads, timings=timings
+    )
+    return timings
 
 
-def traced_ray_arrays(staged: StagedGather) -> tuple[np.ndarray, np.ndarray]:
-    """The (n, 3) float32 origins and directions the gather traces, all tiles concatenated."""
-    P, M, sampler = staged.positions.shape[0], staged.M, staged.sampler
-    seq = make_sequence("halton", sampler.dims, 0)
-    rows = torch.arange(P)
-    u = seq.sample(rows, torch.zeros_like(rows), M).reshape(-1, sampler.dims)
-    rec = sampler.sample(u, staged.normals.repeat_interleave(M, 0))
-    idx, counts = traced_rays(rec.weight, P)
-    return traced_origins(staged.origins, counts).numpy(), traced_directions(rec.wi, idx).numpy()
+def start_up(points_per_side: int, rays: int) -> dict:
+    """Import, first and second gather in a fresh interpreter (the compiled engine comes from Numba's cache)."""
+    code = f"""
+import json, time
+t0 = time.perf_counter()
+import torch_affinity as ta
+from torch_affinity.scenes import sphere_shadow
+t1 = time.perf_counter()
+b = sphere_shadow(points_per_side={points_per_side}); scene = b.scene()
+s = lambda: ta.AffinitySampler(ta.EnvironmentSampler(b.env))
+r1 = ta.gather_irradiance(scene, b.positions, b.normals, s(), {rays}, seed=1)
+r2 = ta.gather_irradiance(scene, b.positions, b.normals, s(), {rays}, seed=2)
+print(json.dumps({{"import": t1 - t0, "first_gather": r1.seconds, "second_gather": r2.seconds}}))
+"""
+    t = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    result["process"] = time.perf_counter() - t
+    result["stderr"] = out.stderr.strip()
+    return result
 
 
-def measure(points_per_side: int, rays: int, repeat: int, tile_rays: int) -> dict:
+def measure(points_per_side: int, rays: int, affinity_rays: int, repeat: int) -> dict:
     built = sphere_shadow(points_per_side=points_per_side)
     scene = built.scene()
-    sampler = EnvironmentSampler(built.env)
-    P = built.positions.shape[0]
-    candidates = P * rays
-    staged = StagedGather(scene, built.positions, built.normals, sampler, rays, tile_rays)
-
-    # Warm-up: compiles the kernels (their one-off cost is reported, not timed below).
-    t0 = time.perf_counter()
-    gather_irradiance(scene, built.positions, built.normals, sampler, rays, tile_rays=tile_rays)
-    first_call = time.perf_counter() - t0
-
-    o, d = traced_ray_arrays(staged)
-    n_rays = len(o)
-    # Interleaved repeats: each measurement gets its chance at a quiet moment of a shared machine.
+    pos, nrm = built.positions, built.normals
+    env = ta.EnvironmentSampler(built.env)
+    affinity = ta.AffinitySampler(env)
+    paper = ta.AffinitySampler(env, rule="paper")
+    P = len(pos)
+    ta.gather_irradiance(scene, pos, nrm, affinity, 16)  # loads (or compiles) the native engine
+    o, d = traced_rays(scene, pos, nrm, env, rays)
     runs = {
-        "one": lambda: scene._embree.run(o, d, query="OCCLUDED"),
-        "pool": lambda: scene._run(o, d, "OCCLUDED"),
-        "gather": lambda: gather_irradiance(scene, built.positions, built.normals, sampler, rays, tile_rays=tile_rays),
-        "staged": staged.run,
+        "embree_one": lambda: scene._embree.run(o, d, query="OCCLUDED"),
+        "embree_pool": lambda: scene._run(o, d, "OCCLUDED"),
+        "env_gather": lambda: ta.gather_irradiance(scene, pos, nrm, env, rays),
+        "affinity_1": lambda: ta.gather_irradiance(scene, pos, nrm, affinity, affinity_rays, threads=1),
+        "affinity_2": lambda: ta.gather_irradiance(scene, pos, nrm, affinity, affinity_rays, threads=2),
+        "affinity_torch": lambda: ta.gather_irradiance(scene, pos, nrm, affinity, affinity_rays, engine="torch"),
+        "parts_env": lambda: parts(scene, pos, nrm, env, affinity_rays, 1),
+        "parts_efficient": lambda: parts(scene, pos, nrm, affinity, affinity_rays, 1),
+        "parts_paper": lambda: parts(scene, pos, nrm, paper, affinity_rays, 1),
     }
-    best, last = dict.fromkeys(runs, float("inf")), {}
-    stages = dict.fromkeys(StagedGather.STAGES, float("inf"))
+    best: dict = {}
+    last: dict = {}
     for _ in range(repeat):
         for key, fn in runs.items():
-            t, last[key] = best_of(1, fn)
-            best[key] = min(best[key], t)
-        stages = {k: min(v, last["staged"][0][k]) for k, v in stages.items()}
-    t_one, t_pool, t_gather, result = best["one"], best["pool"], best["gather"], last["gather"]
-    assert int(result.traced.sum()) == n_rays, "the precomputed rays are not the gather's"
-    _, E_staged, traced_staged = last["staged"]
-    assert torch.equal(E_staged, result.irradiance) and torch.equal(traced_staged, result.traced), "staged gather differs"
-
-    per_candidate = (stages["sequence"] + stages["sampling"]) / candidates
-    per_ray_pool = t_pool / n_rays
+            t = time.perf_counter()
+            last[key] = fn()
+            dt = time.perf_counter() - t
+            if key.startswith("parts"):
+                best[key] = {k: min(v, best.get(key, {}).get(k, float("inf"))) for k, v in last[key].items()}
+            else:
+                best[key] = min(dt, best.get(key, float("inf")))
+    env_result = last["env_gather"]
+    assert int(env_result.traced.sum()) == len(o), "the precomputed rays are not the gather's"
+    n_rays = len(o)
+    ray_one = best["embree_one"] / n_rays
+    candidates = P * affinity_rays
+    per = {k: {part: s / candidates * 1e9 for part, s in best[k].items()} for k in ("parts_env", "parts_efficient", "parts_paper")}
+    table = {}
+    for label, key in (("environment", "parts_env"), ("efficient", "parts_efficient"), ("paper", "parts_paper")):
+        p = per[key]
+        table[label] = {
+            "draw_ns": p["draw"],
+            "update_ns": p["update"],
+            "trace_ns_per_candidate": p["trace"],
+            "candidate_ns": p["draw"] + p["update"],
+            "candidate_over_ray": (p["draw"] + p["update"]) / (ray_one * 1e9),
+        }
+    for label in ("efficient", "paper"):
+        table[label]["accept_roulette_ns"] = table[label]["draw_ns"] - table["environment"]["draw_ns"]
+        table[label]["rule_update_ns"] = table[label]["update_ns"] - table["environment"]["update_ns"]
     return {
         "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
-        "scene": {"name": built.name, "triangles": scene.n_triangles, "points": P, "candidates_per_point": rays},
-        "threads": {"torch": torch.get_num_threads(), "embree_pool": scene.threads},
-        "compiled": False,
-        "first_call_seconds": first_call,
-        "candidates": candidates,
+        "load_average": os.getloadavg(),
+        "scene": {"name": built.name, "triangles": scene.n_triangles, "points": P, "candidates_per_point": rays, "affinity_candidates_per_point": affinity_rays},
         "traced_rays": n_rays,
-        "embree_1_thread_rays_per_s": n_rays / t_one,
-        "embree_pool_rays_per_s": n_rays / t_pool,
-        "gather_seconds": t_gather,
-        "gather_traced_rays_per_s": n_rays / t_gather,
-        "gather_over_pool": (n_rays / t_gather) / (n_rays / t_pool),
-        "candidate_over_ray": per_candidate / per_ray_pool,
-        "stage_ns_per_candidate": {k: v / candidates * 1e9 for k, v in stages.items()},
-        "stage_seconds_total": sum(stages.values()),
+        "embree_1_thread_rays_per_s": n_rays / best["embree_one"],
+        "embree_pool_rays_per_s": n_rays / best["embree_pool"],
+        "env_gather_seconds": best["env_gather"],
+        "env_gather_rays_per_s": n_rays / best["env_gather"],
+        "env_gather_over_pool": best["embree_pool"] / best["env_gather"],
+        "ray_ns_one_thread": ray_one * 1e9,
+        "parts": table,
+        "affinity_seconds": {"threads_1": best["affinity_1"], "threads_2": best["affinity_2"], "torch_engine": best["affinity_torch"]},
+        "thread_scaling": best["affinity_1"] / best["affinity_2"],
+        "native_over_torch": best["affinity_torch"] / best["affinity_2"],
+        "start_up": start_up(points_per_side, affinity_rays),
     }
 
 
 def print_report(r: dict) -> None:
-    print(f"command: {r['command']}")
     s = r["scene"]
-    print(f"scene {s['name']}: {s['triangles']} triangles, {s['points']} points x {s['candidates_per_point']} candidates "
-          f"= {r['candidates']} candidates, {r['traced_rays']} traced rays; torch threads {r['threads']['torch']}, "
-          f"embree pool {r['threads']['embree_pool']}, compiled kernels {r['compiled']}")
-    print(f"first gather (includes compiling): {r['first_call_seconds']:.2f} s")
-    print()
-    print(f"{'measurement':42s} {'M rays/s':>9s} {'vs pool':>8s}")
-    rows = [
+    print(f"command: {r['command']}   (load average {', '.join(f'{x:.2f}' for x in r['load_average'])})")
+    print(f"scene {s['name']}: {s['triangles']} triangles, {s['points']} points; environment gather {s['candidates_per_point']} candidates "
+          f"({r['traced_rays']} traced rays), affinity gathers {s['affinity_candidates_per_point']}")
+    print(f"\n{'measurement':44s} {'M rays/s':>9s} {'vs pool':>8s}")
+    for name, rate in (
         ("(a) embree OCCLUDED, 1 thread", r["embree_1_thread_rays_per_s"]),
         ("(a) embree OCCLUDED, Scene pool", r["embree_pool_rays_per_s"]),
-        (f"(b) gather_irradiance ({r['gather_seconds']:.3f} s)", r["gather_traced_rays_per_s"]),
-    ]
-    for name, rate in rows:
-        print(f"{name:42s} {rate / 1e6:9.2f} {rate / r['embree_pool_rays_per_s']:8.1%}")
-    print(f"candidate cost / ray cost (sequence + sample per candidate / pooled trace per ray): {r['candidate_over_ray']:.2f}")
-    print()
-    print("gather stages (ns per candidate, staged run, best of repeats):")
-    total = sum(r["stage_ns_per_candidate"].values())
-    for k, v in r["stage_ns_per_candidate"].items():
-        print(f"  {k:14s} {v:7.1f}  {v / total:6.1%}")
-    print(f"  {'total':14s} {total:7.1f}")
+        (f"(b) native environment gather ({r['env_gather_seconds']:.3f} s)", r["env_gather_rays_per_s"]),
+    ):
+        print(f"{name:44s} {rate / 1e6:9.2f} {rate / r['embree_pool_rays_per_s']:8.1%}")
+    print(f"\n(c) ns per candidate, one thread (a traced ray: {r['ray_ns_one_thread']:.1f} ns)")
+    print(f"{'sampler':12s} {'draw':>7s} {'update':>7s} {'accept+roulette':>16s} {'rule update':>12s} {'candidate':>10s} {'/ ray':>6s} {'trace':>7s}")
+    for label, v in r["parts"].items():
+        ar = f"{v['accept_roulette_ns']:16.1f}" if "accept_roulette_ns" in v else f"{'':16s}"
+        ru = f"{v['rule_update_ns']:12.1f}" if "rule_update_ns" in v else f"{'':12s}"
+        print(f"{label:12s} {v['draw_ns']:7.1f} {v['update_ns']:7.1f} {ar} {ru} {v['candidate_ns']:10.1f} {v['candidate_over_ray']:6.2f} {v['trace_ns_per_candidate']:7.1f}")
+    a = r["affinity_seconds"]
+    print(f"\n(d) affinity gather: 1 thread {a['threads_1']:.3f} s, 2 threads {a['threads_2']:.3f} s (scaling {r['thread_scaling']:.2f}x); "
+          f"torch engine {a['torch_engine']:.3f} s (native {r['native_over_torch']:.1f}x faster)")
+    u = r["start_up"]
+    print(f"(e) new process: import {u['import']:.2f} s, first gather {u['first_gather']:.3f} s, second {u['second_gather']:.3f} s, "
+          f"whole process {u['process']:.2f} s" + (f"; stderr: {u['stderr']}" if u["stderr"] else ""))
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--points-per-side", type=int, default=32, help="shading points: this squared (default 32 -> 1024)")
-    ap.add_argument("--rays", type=int, default=1024, help="candidates per point (default 1024)")
+    ap.add_argument("--rays", type=int, default=1024, help="candidates per point of the environment gather (default 1024)")
+    ap.add_argument("--affinity-rays", type=int, default=256, help="candidates per point of the affinity gathers (default 256)")
     ap.add_argument("--repeat", type=int, default=5, help="timings per measurement; the best counts")
-    ap.add_argument("--tile-rays", type=int, default=None, help="the gather's tile size (default: its own)")
     ap.add_argument("--json", help="also write the results here")
     args = ap.parse_args(argv)
-    tile = args.tile_rays or gather_irradiance.__kwdefaults__["tile_rays"]
-    r = measure(args.points_per_side, args.rays, args.repeat, tile)
+    r = measure(args.points_per_side, args.rays, args.affinity_rays, args.repeat)
     print_report(r)
     if args.json:
         with open(args.json, "w") as f:

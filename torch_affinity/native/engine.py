@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -178,6 +179,7 @@ def run(
     threads: int | None = None,
     group_size: int = DEFAULT_GROUP,
     progress=None,
+    timings: dict[str, float] | None = None,
 ) -> NativeSums:
     """Run the round loop natively over all points.
 
@@ -192,6 +194,8 @@ def run(
         threads: worker threads (default: the CPU count); results do not depend on it.
         group_size: points per group; results do not depend on it.
         progress: optional callable receiving the number of points finished by each group.
+        timings: optional dict receiving the seconds spent in ``"draw"``, ``"trace"`` and
+            ``"update"`` (summed over threads; for benchmarks).
 
     Returns:
         The per-point sums (:class:`NativeSums`).
@@ -248,6 +252,7 @@ def run(
             return embree.run(o, d, query=query)
 
     local = threading.local()
+    lock = threading.Lock()
     no_hit = np.full(group * round_size, -1, np.int32)
 
     def run_group(g0: int) -> int:
@@ -262,7 +267,9 @@ def run(
         stats[:] = 0.0
         active = np.ones(G, np.bool_)
         still = G
+        clock = [0.0, 0.0, 0.0]
         while still:
+            t0 = time.perf_counter()
             n = K.draw_round(
                 points, active, round_size, budget, goal_np, limit_np, done, sums.traced, normals_np, origins_np,
                 seq_kind, keys, halton_table, base.kind, base.fraction,
@@ -272,7 +279,9 @@ def run(
             )
             if n < 0:
                 raise FloatingPointError("the paper rule produced a non-finite acceptance")
+            t1 = time.perf_counter()
             hit = trace(ws.ray_o[:n], ws.ray_d[:n]) if (trace is not None and n) else no_hit[:n]
+            t2 = time.perf_counter()
             still = K.update_round(
                 points, active, budget, goal_np, limit_np, n, hit, emissive, face_radiance,
                 ws.ray_slot, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
@@ -281,6 +290,14 @@ def run(
             )
             if still < 0:
                 raise ValueError("ratings must be finite and non-negative")
+            t3 = time.perf_counter()
+            clock[0] += t1 - t0
+            clock[1] += t2 - t1
+            clock[2] += t3 - t2
+        if timings is not None:
+            with lock:
+                for key, seconds in zip(("draw", "trace", "update"), clock):
+                    timings[key] = timings.get(key, 0.0) + seconds
         if progress is not None:
             progress(G)
         return G
