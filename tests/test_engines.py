@@ -184,3 +184,23 @@ def test_engine_choice() -> None:
     custom = ta.AffinitySampler(ta.EnvironmentSampler(env), rule="paper", rating=lambda L, Le: torch.ones(L.shape[0], dtype=torch.float64))
     assert not native.supports(custom)
     assert native.supports(ta.AffinitySampler(ta.MixtureSampler(ta.EnvironmentSampler(env), ta.CosineSampler(env))))
+
+
+def test_counters_beyond_int32_match_the_reference() -> None:
+    """Counters past 2^31 (a point's 2^31-th candidate, or 2^31 candidates in all): the native
+    numbers are the torch sequences' numbers (int64 arithmetic throughout, no wrap)."""
+    from torch_affinity.native import kernels
+    from torch_affinity.sequences import hash32, hash_uniform, radical_inverse
+
+    counters = torch.tensor([0, 1, 2**31 - 1, 2**31, 2**31 + 12345, 2**40 + 7], dtype=torch.int64)
+    table = np.zeros((0, 2))
+    for dim, base in ((0, 2), (1, 3)):
+        want = radical_inverse(counters, base).numpy()
+        got = np.array([kernels.halton(int(c), dim, table) for c in counters])
+        assert np.array_equal(got, want)
+    point = torch.tensor([3])
+    want = hash_uniform(5, 8, point, counters, 0).numpy()
+    key = native._key(5, 8, 0)
+    h = int(hash32(point ^ key))
+    got = np.array([kernels.hash_unit(h, int(c)) for c in counters])
+    assert np.array_equal(got, want)
