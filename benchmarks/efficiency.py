@@ -6,13 +6,17 @@ sampler, independent seed), wall time, traced and candidate counts, the efficien
 interval over points; also the ratio at equal traced rays, ``1 / (relMSE x traced)``, and the
 measured cost of a candidate relative to a traced ray.
 
-    python benchmarks/efficiency.py --json efficiency.json
+    python benchmarks/efficiency.py --json efficiency.json [--engine native|torch] [--threads N]
+
+Times are steady state (each sampler is warmed up once per scene: the first call of a process
+loads the compiled native engine from Numba's cache); the first call's time is reported apart.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import torch
@@ -71,7 +75,7 @@ def bootstrap_ratio(err_a: torch.Tensor, t_a: float, err_b: torch.Tensor, t_b: f
 
 
 def run(args: argparse.Namespace) -> dict:
-    results: dict = {"command": "python benchmarks/efficiency.py " + " ".join(args.argv), "scenes": {}}
+    results: dict = {"command": "python benchmarks/efficiency.py " + " ".join(args.argv), "load_average_start": os.getloadavg(), "scenes": {}}
     for name in args.scenes:
         built = BUILTIN_SCENES[name](points_per_side=args.points_per_side)
         scene = built.scene()
@@ -82,18 +86,19 @@ def run(args: argparse.Namespace) -> dict:
         # raw pooled Embree on the base's rays (best of 3); the candidate cost is the rest of a gather.
         aff = ta.AffinitySampler(ta.EnvironmentSampler(built.env), candidate_cost=args.candidate_cost)
         c_ray = ray_cost(scene, pos, nrm, ta.EnvironmentSampler(built.env))
-        ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1)  # warm-up (compilation)
-        wet = min((ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1) for _ in range(3)), key=lambda r: r.seconds)
+        opts = dict(engine=args.engine, threads=args.threads)
+        first = ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1, **opts).seconds  # warm-up (loads the engine)
+        wet = min((ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1, **opts) for _ in range(3)), key=lambda r: r.seconds)
         c_cand = max(wet.seconds - float(wet.traced.sum()) * c_ray, 0.0) / float(wet.candidates.sum())
-        table = {"candidate_cost_over_ray": c_cand / c_ray if c_ray > 0 else float("inf"),
+        table = {"candidate_cost_over_ray": c_cand / c_ray if c_ray > 0 else float("inf"), "first_call_seconds": first,
                  "ns_per_candidate": c_cand * 1e9, "ns_per_ray": c_ray * 1e9, "runs": {}}
         for budget in args.budgets:
             row: dict = {}
             for label, sampler in samplers(built.env, args.candidate_cost).items():
-                ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=99)  # warm-up (compilation)
+                ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=99, **opts)  # warm-up
                 errs, secs, traced, cands = [], 0.0, 0, 0
                 for seed in range(args.seeds):
-                    r = ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=seed)
+                    r = ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=seed, **opts)
                     errs.append(rel_mse(r.irradiance, ref))
                     secs += r.seconds
                     traced += int(r.traced.sum())
@@ -124,7 +129,8 @@ def run(args: argparse.Namespace) -> dict:
 def print_scene(name: str, table: dict) -> None:
     print(
         f"\n== {name}  (affinity sampler: {table['ns_per_candidate']:.0f} ns a candidate besides tracing, "
-        f"{table['ns_per_ray']:.0f} ns a traced ray: ratio {table['candidate_cost_over_ray']:.2f})"
+        f"{table['ns_per_ray']:.0f} ns a traced ray: ratio {table['candidate_cost_over_ray']:.2f}; "
+        f"first call {table['first_call_seconds']:.3f} s; load {os.getloadavg()[0]:.2f})"
     )
     print(f"{'budget':>6} {'sampler':<14} {'relMSE':>9} {'time s':>7} {'traced':>7} {'cand':>6}  {'eff/base @time [95% CI]':<26} {'@traced [95% CI]':<24}")
     for budget, row in table["runs"].items():
@@ -148,6 +154,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--points-per-side", type=int, default=16)
     p.add_argument("--reference", type=int, default=16384, help="candidates per point of the reference")
     p.add_argument("--candidate-cost", type=float, default=0.25, help="candidate cost the efficient rule assumes")
+    p.add_argument("--engine", choices=["native", "torch"], default=None, help="engine (default: native where it runs)")
+    p.add_argument("--threads", type=int, default=None, help="native engine threads (default: the CPU count)")
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
     args.argv = sys.argv[1:] if argv is None else argv

@@ -138,7 +138,9 @@ def measure(points_per_side: int, rays: int, affinity_rays: int, repeat: int) ->
     return {
         "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
         "load_average": os.getloadavg(),
-        "scene": {"name": built.name, "triangles": scene.n_triangles, "points": P, "candidates_per_point": rays, "affinity_candidates_per_point": affinity_rays},
+        "scene": {
+            "name": built.name, "triangles": scene.n_triangles, "points": P, "candidates_per_point": rays, "affinity_candidates_per_point": affinity_rays,
+        },
         "traced_rays": n_rays,
         "embree_1_thread_rays_per_s": n_rays / best["embree_one"],
         "embree_pool_rays_per_s": n_rays / best["embree_pool"],
@@ -171,7 +173,8 @@ def print_report(r: dict) -> None:
     for label, v in r["parts"].items():
         ar = f"{v['accept_roulette_ns']:16.1f}" if "accept_roulette_ns" in v else f"{'':16s}"
         ru = f"{v['rule_update_ns']:12.1f}" if "rule_update_ns" in v else f"{'':12s}"
-        print(f"{label:12s} {v['draw_ns']:7.1f} {v['update_ns']:7.1f} {ar} {ru} {v['candidate_ns']:10.1f} {v['candidate_over_ray']:6.2f} {v['trace_ns_per_candidate']:7.1f}")
+        print(f"{label:12s} {v['draw_ns']:7.1f} {v['update_ns']:7.1f} {ar} {ru} {v['candidate_ns']:10.1f} "
+              f"{v['candidate_over_ray']:6.2f} {v['trace_ns_per_candidate']:7.1f}")
     a = r["affinity_seconds"]
     print(f"\n(d) affinity gather: 1 thread {a['threads_1']:.3f} s, 2 threads {a['threads_2']:.3f} s (scaling {r['thread_scaling']:.2f}x); "
           f"torch engine {a['torch_engine']:.3f} s (native {r['native_over_torch']:.1f}x faster)")

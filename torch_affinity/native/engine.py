@@ -60,7 +60,7 @@ class _Rule:
     heights: np.ndarray  # (levels,) int64
     offsets: np.ndarray  # (levels,) int64
     a_min: np.ndarray  # (levels,) float64
-    row_cells: np.ndarray  # (levels, H) int64
+    row_terms: np.ndarray  # (levels, H) int64: level offset + cell row * 2h
     col_cells: np.ndarray  # (levels, W) int64
     nested: np.ndarray  # (levels,) bool
 
@@ -102,7 +102,7 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
     rows, cols, nested = cell_tables(heights, shape)
     return _Rule(
         kind, round_size, params.astype(np.float64), np.array(heights, np.int64), offsets.astype(np.int64), np.array(a_min, np.float64),
-        torch.stack(rows).numpy(), torch.stack(cols).numpy(), np.array(nested, np.bool_),
+        np.stack([o + r.numpy() * (2 * h) for o, r, h in zip(offsets, rows, heights)]), torch.stack(cols).numpy(), np.array(nested, np.bool_),
     )
 
 
@@ -274,7 +274,7 @@ def run(
                 points, active, round_size, budget, goal_np, limit_np, done, sums.traced, normals_np, origins_np,
                 seq_kind, keys, halton_table, base.kind, base.fraction,
                 marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
-                rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_cells, rule.col_cells, rule.nested,
+                rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
                 ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
             )
             if n < 0:
@@ -286,7 +286,7 @@ def run(
                 points, active, budget, goal_np, limit_np, n, hit, emissive, face_radiance,
                 ws.ray_slot, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
                 sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, done,
-                rule.kind, current, ws.cells, stats, rule.heights, rule.offsets, rule.row_cells, rule.col_cells, rule.nested, R,
+                rule.kind, current, ws.cells, stats, rule.heights, rule.offsets, rule.row_terms, rule.col_cells, rule.nested, R,
             )
             if still < 0:
                 raise ValueError("ratings must be finite and non-negative")

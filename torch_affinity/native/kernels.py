@@ -230,17 +230,17 @@ def map_angles(x, y, z, R):
 
 
 @_inline
-def map_pixel(slot, level, env_row, env_col, theta, phi, pixels_per_slot, heights, offsets, row_cells, col_cells, nested):
-    """``AffinityMap.pixels`` at ``level``: from the environment pixel where the level's cells
-    are unions of pixels (``nested``), else from the map-frame angles."""
-    h = heights[level]
+def map_pixel(slot, level, env_row, env_col, theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested):
+    """``AffinityMap.pixels`` at ``level`` when some level is finer than the environment map:
+    from the environment pixel where the level's cells are unions of pixels (``nested``), else
+    from the map-frame angles. (With every level nested the callers index ``row_terms``,
+    ``offset + cell row * 2h`` per environment row, and ``col_cells`` directly.)"""
     if nested[level]:
-        cell = row_cells[level, env_row] * (2 * h) + col_cells[level, env_col]
-    else:
-        row = clamp(int(theta * (h / math.pi)), 0, h - 1)
-        col = clamp(int(phi * (2 * h / TWO_PI)), 0, 2 * h - 1)
-        cell = row * (2 * h) + col
-    return slot * pixels_per_slot + offsets[level] + cell
+        return slot * pixels_per_slot + row_terms[level, env_row] + col_cells[level, env_col]
+    h = heights[level]
+    row = clamp(int(theta * (h / math.pi)), 0, h - 1)
+    col = clamp(int(phi * (2 * h / TWO_PI)), 0, 2 * h - 1)
+    return slot * pixels_per_slot + offsets[level] + row * (2 * h) + col
 
 
 @_inline
@@ -253,7 +253,7 @@ def draw_round(
     points, active, K, budget, goal, limit, done, n_traced, normals, origins,
     seq_kind, keys, halton_table, samp_kind, fraction,
     marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
-    rule_kind, current, cells, stats, rule_f, heights, offsets, a_min, row_cells, col_cells, nested,
+    rule_kind, current, cells, stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
     ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
 ):
     """One round of K candidates for every active slot of a group: numbers, base sample,
@@ -278,8 +278,9 @@ def draw_round(
             record whose epoch is not its slot's is empty; stats: (G, 4) float64 per-slot
             sums of the efficient rule (candidates, u / a, u^2 / a, u_pred^2 / a); rule_f: (4,)
             float64 (prior, tol, floor, cost); heights, offsets, a_min: (levels,) the pyramid
-            (one level for the efficient rule); row_cells, col_cells: (levels, H) and
-            (levels, W) int64 map cell row of every environment row and column, nested:
+            (one level for the efficient rule); row_terms, col_cells: (levels, H) and
+            (levels, W) int64: ``offset + cell row * 2h`` of every environment row and the cell
+            column of every column (``affinity_map.cell_tables``), nested:
             (levels,) bool whether a level's cells are unions of pixels
             (``affinity_map.cell_tables``).
         ray_*: output buffers of at least (active slots) x K rays (slot, origin, float32
@@ -393,7 +394,10 @@ def draw_round(
             a = 1.0
             if rule_kind == EFFICIENT:
                 if scale > 0:
-                    q = map_pixel(g, 0, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_cells, col_cells, nested)
+                    if fine_levels:
+                        q = map_pixel(g, 0, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
+                    else:
+                        q = g * pixels_per_slot + row_terms[0, er] + col_cells[0, ec]
                     s2 = 0.0
                     t = 0.0
                     share = 0.0
@@ -408,7 +412,10 @@ def draw_round(
                     a = clamp(a, floor_, 1.0)
             elif rule_kind == PAPER:
                 for level in range(levels):
-                    q = map_pixel(g, level, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_cells, col_cells, nested)
+                    if fine_levels:
+                        q = map_pixel(g, level, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
+                    else:
+                        q = g * pixels_per_slot + row_terms[level, er] + col_cells[level, ec]
                     if cells[q, 0] == current[g]:
                         den = cells[q, 2] + prior
                         a_t = (cells[q, 1] + prior) / (den if den > 1e-300 else 1e-300)
@@ -457,7 +464,7 @@ def update_round(
     points, active, budget, goal, limit, n_rays, hit, emissive, face_radiance,
     ray_slot, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
     count, shift, sum1, sum2, n_traced, done,
-    rule_kind, current, cells, stats, heights, offsets, row_cells, col_cells, nested, R,
+    rule_kind, current, cells, stats, heights, offsets, row_terms, col_cells, nested, R,
 ):
     """Fold one round's trace into the moments, the traced counts and the rule's state.
 
@@ -547,7 +554,10 @@ def update_round(
             if not (rating >= 0.0) or rating == math.inf:
                 return -1
             for level in range(levels):
-                q = map_pixel(g, level, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_cells, col_cells, nested)
+                if fine_levels:
+                    q = map_pixel(g, level, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
+                else:
+                    q = g * pixels_per_slot + row_terms[level, er] + col_cells[level, ec]
                 if cells[q, 0] != current[g]:
                     cells[q, 1] = 0.0
                     cells[q, 2] = 0.0
@@ -558,7 +568,10 @@ def update_round(
             bw = ray_bw[r]
             u = got * bw
             u_pred = want * bw
-            q = map_pixel(g, 0, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_cells, col_cells, nested)
+            if fine_levels:
+                q = map_pixel(g, 0, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
+            else:
+                q = g * pixels_per_slot + row_terms[0, er] + col_cells[0, ec]
             if cells[q, 0] != current[g]:
                 cells[q, 1] = 0.0
                 cells[q, 2] = 0.0
