@@ -74,18 +74,18 @@ def frac_sum(a, b):
 
 
 @_inline
-def invert_cdf(cdf, guide, u, row, bins, buckets, steps):
-    """``kernels.invert_cdf`` for one ``u``."""
+def invert_cdf(cdf, guide, u, row, bins, buckets):
+    """``distribution.invert_cdf`` for one ``u``: the guide cell brackets the bin, then a binary
+    search until the bracket closes (the reference's fixed step count only repeats the last
+    step once it has closed: the same bin)."""
     cell = int(u * buckets)
     if cell > buckets - 1:
         cell = buckets - 1
-    if cell < 0:
-        cell = 0
     cell += row * (buckets + 1)
     lo = guide[cell]
     hi = guide[cell + 1]
     base = row * (bins + 1)
-    for _ in range(steps):
+    while lo < hi:
         mid = (lo + hi + 1) >> 1
         if cdf[base + mid] <= u:
             lo = mid
@@ -116,62 +116,53 @@ def env_pixel(wx, wy, wz, R, H, W):
     return clamp(row, 0, H - 1), clamp(col, 0, W - 1)
 
 
-_R6, _R12, _R20, _R30, _R42, _R56, _R72, _R90, _R110, _R132 = (1.0 / k for k in (6, 12, 20, 30, 42, 56, 72, 90, 110, 132))
-SMALL_ANGLE = 0.1
-"""Widest pixel (in phi) whose in-pixel offset takes the polynomial sine and cosine below."""
+_R6, _R12, _R20, _R30, _R42, _R56, _R72, _R90 = (1.0 / k for k in (6, 12, 20, 30, 42, 56, 72, 90))
+SMALL_ANGLE = 0.05
+"""Widest pixel (in phi, radians) whose in-pixel offset takes the polynomial sine and cosine."""
 
 
 @_inline
-def sincos_offset(col, f, step, col_cos, col_sin):
-    """``cos`` and ``sin`` of ``(col + f) * step`` from the column edge's tabulated values and
-    Taylor polynomials of the offset ``d = f * step`` (exact to 1e-22 for ``step <= 0.1``;
-    libm for wider pixels). Agrees with ``math.cos``/``math.sin`` to a few ulps."""
-    if step > SMALL_ANGLE:
-        phi = (col + f) * step
-        return math.cos(phi), math.sin(phi)
-    d = f * step
-    d2 = d * d
-    sin_d = d * (1.0 - d2 * _R6 * (1.0 - d2 * _R20 * (1.0 - d2 * _R42 * (1.0 - d2 * _R72 * (1.0 - d2 * _R110)))))
-    cos_d = 1.0 - d2 * 0.5 * (1.0 - d2 * _R12 * (1.0 - d2 * _R30 * (1.0 - d2 * _R56 * (1.0 - d2 * _R90 * (1.0 - d2 * _R132)))))
-    c, s = col_cos[col], col_sin[col]
-    return c * cos_d - s * sin_d, s * cos_d + c * sin_d
-
-
-@_inline
-def sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, shape, R, col_cos, col_sin):
+def sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, col_cos, col_sin, step):
     """``samplers.environment._choose_pixels`` and ``_directions`` for one candidate.
+
+    The sine and cosine of the in-pixel azimuth come from the column edge's tabulated values and
+    Taylor polynomials of the offset ``d < step`` (exact to 1e-17 for ``step <= SMALL_ANGLE``,
+    libm for wider pixels): a few ulps from libm's.
 
     Returns ``(x, y, z, row, col)``: the world direction and the pixel.
     """
-    H, W, Gm, Gc, steps_m, steps_c = shape[0], shape[1], shape[2], shape[3], shape[4], shape[5]
-    row = invert_cdf(marginal, m_guide, u0, 0, H, Gm, steps_m)
+    row = invert_cdf(marginal, m_guide, u0, 0, H, Gm)
     c0 = marginal[row]
     c1 = marginal[row + 1]
-    width = c1 - c0
-    if width < 1e-300:
-        width = 1e-300
-    f0 = clamp((u0 - c0) / width, 0.0, 1.0)
-    top = 1.0 if row == H - 1 else INSIDE
-    if f0 > top:
-        f0 = top
+    f0 = min(max((u0 - c0) / max(c1 - c0, 1e-300), 0.0), 1.0)
+    if row != H - 1:
+        f0 = min(f0, INSIDE)
     e0 = cos_edges[row]
     cos_t = e0 + f0 * (cos_edges[row + 1] - e0)
-    col = invert_cdf(conditional, c_guide, u1, row, W, Gc, steps_c)
-    d0 = conditional[row * (W + 1) + col]
-    d1 = conditional[row * (W + 1) + col + 1]
-    width = d1 - d0
-    if width < 1e-300:
-        width = 1e-300
-    f1 = clamp((u1 - d0) / width, 0.0, INSIDE)
-    cos_p, sin_p = sincos_offset(col, f1, TWO_PI / W, col_cos, col_sin)
-    s = 1.0 - cos_t * cos_t
-    sin_t = math.sqrt(s if s > 0.0 else 0.0)
+    col = invert_cdf(conditional, c_guide, u1, row, W, Gc)
+    k = row * (W + 1) + col
+    d0 = conditional[k]
+    d1 = conditional[k + 1]
+    f1 = min(max((u1 - d0) / max(d1 - d0, 1e-300), 0.0), INSIDE)
+    if step <= SMALL_ANGLE:
+        d = f1 * step
+        d2 = d * d
+        sin_d = d * (1.0 - d2 * _R6 * (1.0 - d2 * _R20 * (1.0 - d2 * _R42 * (1.0 - d2 * _R72))))
+        cos_d = 1.0 - d2 * 0.5 * (1.0 - d2 * _R12 * (1.0 - d2 * _R30 * (1.0 - d2 * _R56 * (1.0 - d2 * _R90))))
+        c = col_cos[col]
+        s = col_sin[col]
+        cos_p = c * cos_d - s * sin_d
+        sin_p = s * cos_d + c * sin_d
+    else:
+        phi = (col + f1) * step
+        cos_p = math.cos(phi)
+        sin_p = math.sin(phi)
+    sin_t = math.sqrt(max(1.0 - cos_t * cos_t, 0.0))
     a = sin_t * cos_p
     b = sin_t * sin_p
-    c = cos_t
-    x = R[0] * a + R[1] * b + R[2] * c
-    y = R[3] * a + R[4] * b + R[5] * c
-    z = R[6] * a + R[7] * b + R[8] * c
+    x = R[0] * a + R[1] * b + R[2] * cos_t
+    y = R[3] * a + R[4] * b + R[5] * cos_t
+    z = R[6] * a + R[7] * b + R[8] * cos_t
     return x, y, z, row, col
 
 
@@ -293,7 +284,8 @@ def draw_round(
         Rays written to the buffers; -1 if the paper rule met a non-finite acceptance.
     """
     G = points.shape[0]
-    H, W = shape[0], shape[1]
+    H, W, Gm, Gc = shape[0], shape[1], shape[2], shape[3]
+    step = TWO_PI / W
     n_rays = 0
     prior, floor_, cost = rule_f[0], rule_f[2], rule_f[3]
     fine_levels = False
@@ -357,7 +349,7 @@ def draw_round(
                 u1 = hash_unit(h1, c)
             # Base sample; (er, ec) is the environment pixel of the direction.
             if samp_kind == ENV:
-                x, y, z, er, ec = sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, shape, R, col_cos, col_sin)
+                x, y, z, er, ec = sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, col_cos, col_sin, step)
                 pdf = pixel_pdf[er * W + ec]
                 cos = x * nx + y * ny + z * nz
                 bw = cos / pdf if (cos > 0 and pdf > 0) else 0.0
@@ -369,7 +361,7 @@ def draw_round(
                 if u0 < fraction:
                     v0 = u0 / (fraction if fraction > 1e-300 else 1e-300)
                     v0 = clamp(v0, 0.0, MIX_TOP)
-                    x, y, z, er, ec = sample_env(v0, u1, marginal, m_guide, conditional, c_guide, cos_edges, shape, R, col_cos, col_sin)
+                    x, y, z, er, ec = sample_env(v0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, col_cos, col_sin, step)
                     pa = pixel_pdf[er * W + ec]
                     cs = x * nx + y * ny + z * nz
                     pb = (cs if cs > 0.0 else 0.0) * INV_PI
