@@ -19,6 +19,7 @@ import torch
 from .estimator import GatherResult, Moments
 from .native import engine as native
 from .samplers import AffinitySampler
+from .samplers.base import DirectionSampler
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
 from .torch_engine import gather_rounds, gather_tiles
 
@@ -65,7 +66,7 @@ def gather_irradiance(
     scene: Scene | None,
     positions: torch.Tensor,
     normals: torch.Tensor,
-    sampler,
+    sampler: DirectionSampler,
     rays: int | torch.Tensor,
     *,
     budget: str = "candidates",

@@ -20,16 +20,16 @@ import torch
 
 from .envmap import luminance
 from .estimator import GatherResult, Moments, shade, traced_directions, traced_origins, traced_rays
-from .samplers.base import Feedback
+from .samplers.base import DirectionSampler, Feedback
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
-from .sequences import ROULETTE_STREAM, RandomSequence, make_sequence
+from .sequences import make_sequence
 
 
 def gather_tiles(
     scene: Scene | None,
     positions: torch.Tensor,
     normals: torch.Tensor,
-    sampler,
+    sampler: DirectionSampler,
     rays: int,
     *,
     seed: int = 0,
@@ -67,7 +67,7 @@ def gather_rounds(
     scene: Scene | None,
     positions: torch.Tensor,
     normals: torch.Tensor,
-    sampler,
+    sampler: DirectionSampler,
     rays: int | torch.Tensor,
     *,
     budget: str = "candidates",
@@ -112,7 +112,6 @@ def gather_rounds(
     cap = torch.full((P,), max_candidates or 0, dtype=torch.int64) if max_candidates else 64 * target
     start_time = time.perf_counter()
     directions = make_sequence(sequence, sampler.dims, seed)
-    roulette = RandomSequence(1, seed, ROULETTE_STREAM)
     origins = offset_origins(positions, normals, ray_epsilon)
     moments = Moments(P)
     traced = torch.zeros(P, dtype=torch.int64)
@@ -132,12 +131,12 @@ def gather_rounds(
             rec = sampler.sample(u, normals[ra, None].expand(A, K, 3).reshape(-1, 3))
             slots = active.repeat_interleave(K)  # (A*K,) map of each candidate
             if rule is not None:
-                pixels = rule.pixels(slots, rec)
-                a = rule.accept(slots, pixels)
+                pixels, a = sampler.acceptance(slots, rec)
+                keep = (rec.weight > 0) & sampler.roulette(ra, done[active], K, a, seed)
             else:
                 a = torch.ones_like(rec.weight)
-            xi = roulette.sample(ra, done[active], K).reshape(-1)
-            keep = ((rec.weight > 0) & (xi < a)).reshape(A, K)
+                keep = rec.weight > 0
+            keep = keep.reshape(A, K)
             if budget == "candidates":
                 counted = j[None] < (goal[active] - done[active])[:, None]
             else:  # stop at the goal-th traced ray, and at the cap

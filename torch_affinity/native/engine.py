@@ -24,6 +24,7 @@ import torch
 from ..affinity_map import cell_tables, level_heights
 from ..envmap import EnvironmentMap
 from ..samplers.affinity import AffinitySampler, EfficiencyRule, PaperRule, luminance_ratio
+from ..samplers.base import DirectionSampler
 from ..samplers.cosine import CosineSampler
 from ..samplers.environment import EnvironmentSampler
 from ..samplers.mixture import MixtureSampler
@@ -106,7 +107,7 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
     )
 
 
-def supports(sampler) -> bool:
+def supports(sampler: DirectionSampler) -> bool:
     """Whether the native loop runs ``sampler``: environment, cosine and their one-sample mixture
     (environment first, one map), bare or under an :class:`AffinitySampler` with either rule and
     the default rating. Other samplers run on the torch engine."""
@@ -169,7 +170,7 @@ def run(
     scene: Scene | None,
     normals: torch.Tensor,
     origins: torch.Tensor,
-    sampler,
+    sampler: DirectionSampler,
     goal: torch.Tensor,
     limit: torch.Tensor,
     *,

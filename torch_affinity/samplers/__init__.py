@@ -1,9 +1,21 @@
 """Base direction samplers: each a plain class with ``sample(u, n)`` and ``pdf(wi, n)``."""
 
 from .affinity import AffinitySampler, luminance_ratio
+from .base import AcceptanceRule, DirectionSampler, Feedback
 from .cosine import CosineSampler
 from .environment import EnvironmentSampler
 from .mixture import MixtureSampler, PowerMISSampler
 from .record import DirectionSample
 
-__all__ = ["AffinitySampler", "luminance_ratio", "CosineSampler", "DirectionSample", "EnvironmentSampler", "MixtureSampler", "PowerMISSampler"]
+__all__ = [
+    "AcceptanceRule",
+    "AffinitySampler",
+    "CosineSampler",
+    "DirectionSample",
+    "DirectionSampler",
+    "EnvironmentSampler",
+    "Feedback",
+    "MixtureSampler",
+    "PowerMISSampler",
+    "luminance_ratio",
+]

@@ -40,6 +40,7 @@ import torch
 
 from ..affinity_map import MIN_AFFINITY, AffinityMap, cleared_map
 from ..envmap import EnvironmentMap, luminance
+from ..sequences import ROULETTE_STREAM, RandomSequence
 from .base import Feedback
 from .mixture import MixtureSampler
 from .record import DirectionSample
@@ -264,9 +265,32 @@ class AffinitySampler:
         else:
             raise ValueError(f"unknown acceptance rule {rule!r}: expected 'efficient' or 'paper'")
 
-    def sample(self, u: torch.Tensor, n: torch.Tensor):
-        """The base sampler's candidates (the roulette happens in the gather)."""
+    def sample(self, u: torch.Tensor, n: torch.Tensor) -> DirectionSample:
+        """The base sampler's candidates (:meth:`acceptance` and :meth:`roulette` then decide)."""
         return self.base.sample(u, n)
+
+    def acceptance(self, slots: torch.Tensor, rec: DirectionSample) -> tuple[torch.Tensor, torch.Tensor]:
+        """The rule's map pixels (levels, N) int64 and acceptance (N,) float64 in (0, 1] of
+        candidates ``rec`` of the points in ``slots`` (N,), from the rays of earlier rounds."""
+        pixels = self.rule.pixels(slots, rec)
+        a = self.rule.accept(slots, pixels)
+        if not bool(((a > 0) & (a <= 1)).all()):  # also catches NaN
+            raise RuntimeError("internal error: an acceptance probability is not in (0, 1]; please report it")
+        return pixels, a
+
+    def roulette(self, points: torch.Tensor, start: torch.Tensor, count: int, a: torch.Tensor, seed: int) -> torch.Tensor:
+        """Which candidates survive the roulette: ``xi < a`` with ``xi`` from the sampler's own
+        hashed stream (:data:`~torch_affinity.sequences.ROULETTE_STREAM`), indexed like the
+        directions by (seed, point, counter) and independent of them.
+
+        Args:
+            points: (A,) int64 point ids; start: (A,) int64 first candidate counter of each;
+            count: candidates per point; a: (A * count,) float64 acceptances; seed: the gather's seed.
+
+        Returns:
+            (A * count,) bool.
+        """
+        return RandomSequence(1, seed, ROULETTE_STREAM).sample(points, start, count).reshape(-1) < a
 
     def pdf(self, wi: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
         """The base sampler's candidate pdf (N,) float64."""
