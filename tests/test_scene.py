@@ -317,10 +317,9 @@ def test_offset_scales_with_own_coordinates() -> None:
     o = offset_origins(p, n)
     assert o.dtype == torch.float32 and o.shape == (5, 3)
     offset = (o.double() - p.double()).norm(dim=1)
-    eps = DEFAULT_RAY_EPSILON
-    expected = torch.tensor([1.0, 100.0, 100.0, 1.0, 250.0], dtype=torch.float64) * eps
-    torch.testing.assert_close(offset, expected, rtol=1e-3, atol=0)
-    assert float(offset[1] / offset[0]) == pytest.approx(100.0, rel=1e-3)
+    # max(floor, 64 ulps of float32 max|p|): ulp(0.2) = 2^-25, ulp(100) = 2^-17, ulp(250) = 2^-16.
+    expected = torch.tensor([max(DEFAULT_RAY_EPSILON, 64 * 2.0**-25), 64 * 2.0**-17, 64 * 2.0**-17, DEFAULT_RAY_EPSILON, 64 * 2.0**-16], dtype=torch.float64)
+    torch.testing.assert_close(offset, expected, rtol=1e-2, atol=0)
     # Along the normal.
     torch.testing.assert_close((o.double() - p.double()) / offset[:, None], n.double(), rtol=1e-3, atol=1e-3)
 
@@ -328,7 +327,7 @@ def test_offset_scales_with_own_coordinates() -> None:
 def test_offset_custom_epsilon_and_float64_input() -> None:
     p = torch.tensor([[100.0, 0.0, 0.0]], dtype=torch.float64)
     n = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
-    o = offset_origins(p, n, epsilon=1e-3)
+    o = offset_origins(p, n, epsilon=1e-1)  # the absolute floor exceeds 64 ulps of 100
     assert o.dtype == torch.float32
     assert float(o[0, 2]) == pytest.approx(0.1, rel=1e-6)
     assert float(o[0, 0]) == 100.0

@@ -23,9 +23,13 @@ import time
 import torch
 
 from .envmap import luminance
-from .gather import GatherResult, _Moments, check_points, shade, traced_directions, traced_origins, traced_rays
+from .gather import (
+    PROGRESS_CANDIDATES, GatherResult, _Moments, check_gather_arguments, check_no_nan, progress_bar, shade, traced_directions,
+    traced_origins, traced_rays,
+)
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
 from .sequences import RandomSequence, make_sequence
+from .validation import MAX_ROUND, MEMORY_LIMIT, check_int
 
 PILOT_SEED = 0x5BD1E995
 """Mixed into the seed of the pilot pass of the ``"predicted"`` budget."""
@@ -47,6 +51,7 @@ def gather_adaptive(
     sequence: str = "halton",
     ray_epsilon: float = DEFAULT_RAY_EPSILON,
     tile_points: int | None = None,
+    progress: bool = True,
 ) -> GatherResult:
     """Gather with an :class:`~torch_affinity.samplers.AffinitySampler` (or a base sampler, a = 1).
 
@@ -61,37 +66,54 @@ def gather_adaptive(
         max_candidates: cap on candidates per point for ``"traced"`` and ``"predicted"``
             (default ``64 * rays``).
         seed, sequence, ray_epsilon: as in :func:`~torch_affinity.gather_irradiance`.
-        tile_points: points whose maps are held at once (default: about 2^16 candidates a round).
+        tile_points: points whose maps are held at once (default: about 2^16 candidates a round,
+            and at most :data:`~torch_affinity.validation.MEMORY_LIMIT` bytes of maps).
+        progress: show a progress bar on stderr when the gather runs longer than about 2 s.
 
     Returns:
-        A :class:`~torch_affinity.gather.GatherResult`.
+        A :class:`~torch_affinity.gather.GatherResult`. With ``"traced"`` or ``"predicted"``
+        and a base sampler of zero total mass (an environment sampler on a black map) nothing
+        is drawn: every estimate is exactly 0 with variance 0, and 0 candidates are reported.
 
     Raises:
-        ValueError: bad points, budget or sampler.
+        ValueError: bad points, budget or sampler (see :func:`~torch_affinity.gather.check_gather_arguments`),
+            a sampler with more than one ray per candidate, or maps larger than the memory limit.
     """
-    positions, normals = check_points(positions, normals)
+    positions, normals, rays, max_candidates = check_gather_arguments(
+        scene, positions, normals, sampler, rays, budget, max_candidates, seed, sequence, ray_epsilon)
+    if getattr(sampler, "rays_per_candidate", 1) != 1:
+        raise ValueError(f"budget {budget!r} (and per-point budgets) need a sampler with one ray per candidate, not mis-power")
+    if tile_points is not None:
+        tile_points = check_int("tile_points", tile_points, 1)
     P = positions.shape[0]
+    base = getattr(sampler, "base", sampler)
+    if budget != "candidates" and getattr(base, "total", None) == 0.0:  # nothing to draw: E = 0 exactly
+        zeros = torch.zeros(P, 3, dtype=torch.float64)
+        return GatherResult(zeros, zeros.clone(), torch.zeros(P, dtype=torch.int64), torch.zeros(P, dtype=torch.int64), 0.0)
     if budget == "predicted":
         start_time = time.perf_counter()
         goal = torch.as_tensor(rays, dtype=torch.int64)
-        pilot = gather_adaptive(scene, positions, normals, sampler, rays, seed=seed ^ PILOT_SEED, sequence=sequence, ray_epsilon=ray_epsilon, tile_points=tile_points)
+        pilot = gather_adaptive(scene, positions, normals, sampler, rays, seed=seed ^ PILOT_SEED, sequence=sequence, ray_epsilon=ray_epsilon, tile_points=tile_points, progress=progress)
         rate = (pilot.traced + 1).to(torch.float64) / (pilot.candidates + 2).to(torch.float64)  # Laplace-smoothed
-        cap = max_candidates or 64 * int(goal.max()) if P else 1
+        cap = min(max_candidates or 64 * int(goal.max()), 1 << 24) if P else 1
         budget_p = torch.ceil(goal.to(torch.float64) / rate).to(torch.int64).clamp_(min=goal, max=cap) if P else goal
-        result = gather_adaptive(scene, positions, normals, sampler, budget_p, seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, tile_points=tile_points)
+        result = gather_adaptive(scene, positions, normals, sampler, budget_p, seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, tile_points=tile_points, progress=progress)
         result.seconds = time.perf_counter() - start_time
         return result
-    if budget not in ("candidates", "traced"):
-        raise ValueError(f"unknown budget {budget!r}: expected 'candidates', 'traced' or 'predicted'")
     target = torch.as_tensor(rays, dtype=torch.int64).expand(P).clone() if P else torch.zeros(0, dtype=torch.int64)
-    if P and int(target.min()) < 1:
-        raise ValueError(f"rays must be at least 1 per point, got {int(target.min())}")
-    if getattr(sampler, "rays_per_candidate", 1) != 1:
-        raise ValueError("adaptive gathering needs one ray per candidate")
     rule = getattr(sampler, "rule", None)
-    K = (getattr(sampler, "round_size", None) or int(target.max())) if P else 1
-    tile_points = tile_points or max(1, (1 << 16) // K)
     cap = torch.full((P,), max_candidates or 0, dtype=torch.int64) if max_candidates else 64 * target
+    most = (int(target.max()) if budget == "candidates" else int(cap.max())) if P else 1  # candidates any point may draw
+    # The round: never more than any point can draw (a larger one only draws uncounted candidates),
+    # and at most MAX_ROUND (rounds of a base sampler, a = 1, may be cut freely: same result).
+    K = max(1, min(getattr(sampler, "round_size", None) or most, most, MAX_ROUND))
+    map_bytes = sampler.map_bytes_per_point() if hasattr(sampler, "map_bytes_per_point") else 0
+    if map_bytes > MEMORY_LIMIT:
+        raise ValueError(f"one point's affinity map needs about {map_bytes / 2**30:.1f} GiB, more than the limit of {MEMORY_LIMIT / 2**30:.0f} GiB: lower the resolution")
+    default_tile = max(1, (1 << 16) // K)
+    if map_bytes:
+        default_tile = max(1, min(default_tile, MEMORY_LIMIT // map_bytes))
+    tile_points = tile_points or default_tile
     start_time = time.perf_counter()
     directions = make_sequence(sequence, sampler.dims, seed)
     roulette = RandomSequence(1, seed, ROULETTE_STREAM)
@@ -99,6 +121,8 @@ def gather_adaptive(
     moments = _Moments(P)
     traced = torch.zeros(P, dtype=torch.int64)
     j = torch.arange(K)
+    total = int(target.sum())  # candidates, or traced rays to reach
+    bar = progress_bar(total, "candidate" if budget == "candidates" else "ray", progress and total > PROGRESS_CANDIDATES)
     for p0 in range(0, P, tile_points):
         rows = torch.arange(p0, min(P, p0 + tile_points))
         R = len(rows)
@@ -114,6 +138,8 @@ def gather_adaptive(
             rec = sampler.sample(u, normals[ra, None].expand(A, K, 3).reshape(-1, 3))
             slots = active.repeat_interleave(K)  # (A*K,) map of each candidate
             a = rule.accept(slots, rec.wi) if rule is not None else torch.ones_like(rec.weight)
+            if rule is not None and not bool(((a > 0) & (a <= 1)).all()):  # also catches NaN
+                raise RuntimeError("internal error: an acceptance probability is not in (0, 1]; please report it")
             xi = roulette.sample(ra, done[active], K).reshape(-1)
             keep = ((rec.weight > 0) & (xi < a)).reshape(A, K)
             if budget == "candidates":
@@ -143,6 +169,8 @@ def gather_adaptive(
             else:
                 still = (n_traced[active] < goal[active]) & (done[active] < limit[active])
             active = active[still]
+            bar.update(int(counted.sum()) if budget == "candidates" else int(counts.sum()))
         traced[rows] = n_traced
+    bar.close()
     mean, var = moments.mean_and_variance()
-    return GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time)
+    return check_no_nan(GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time))

@@ -11,6 +11,44 @@ import torch
 from .kernels import kernel
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
 from .sequences import make_sequence
+from .validation import check_choice, check_int, check_max_candidates, check_points, check_rays, check_ray_epsilon, check_scene_and_sampler, check_seed
+
+PROGRESS_CANDIDATES = 1 << 22
+"""Gathers of more candidates than this (about 2 s or more) show a progress bar on stderr."""
+
+
+def progress_bar(total: int, unit: str, enabled: bool):
+    """A tqdm bar on stderr, shown only after 2 s (``enabled`` False: never)."""
+    import sys
+
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit=unit, file=sys.stderr, delay=2.0, leave=False, disable=not enabled, desc="gather")
+
+
+def check_gather_arguments(
+    scene, positions, normals, sampler, rays, budget: str, max_candidates, seed, sequence: str, ray_epsilon: float,
+) -> tuple[torch.Tensor, torch.Tensor, int | torch.Tensor, int | None]:
+    """Validate every argument of a gather (shared by :func:`gather_irradiance` and
+    :func:`~torch_affinity.adaptive.gather_adaptive`); returns ``(positions, normals, rays, max_candidates)``."""
+    check_scene_and_sampler(scene, sampler)
+    positions, normals = check_points(positions, normals)
+    rays = check_rays(rays, positions.shape[0])
+    check_choice("budget", budget, ("candidates", "traced", "predicted"))
+    check_choice("sequence", sequence, ("halton", "random"))
+    max_candidates = check_max_candidates(max_candidates)
+    if max_candidates is not None and budget == "candidates":
+        raise ValueError("max_candidates applies to the 'traced' and 'predicted' budgets only")
+    check_seed(seed)
+    check_ray_epsilon(ray_epsilon)
+    return positions, normals, rays, max_candidates
+
+
+def check_no_nan(result: "GatherResult") -> "GatherResult":
+    """Raise ``RuntimeError`` if an estimate or a variance is NaN (a bug, never a user error)."""
+    if bool(torch.isnan(result.irradiance).any()) or bool(torch.isnan(result.variance).any()):
+        raise RuntimeError("internal error: the gather produced a NaN estimate; please report it")
+    return result
 
 
 @dataclass
@@ -33,38 +71,6 @@ class GatherResult:
     traced: torch.Tensor
     candidates: torch.Tensor
     seconds: float
-
-
-def check_points(positions: torch.Tensor, normals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Validate shading points; return float64 positions and unit normals.
-
-    Args:
-        positions: (P, 3) points; normals: (P, 3) normals (normalised here).
-
-    Raises:
-        ValueError: wrong shapes, non-finite values or a (near) zero-length normal, naming the
-            first bad point.
-    """
-    positions, normals = torch.as_tensor(positions), torch.as_tensor(normals)
-    for name, t in (("positions", positions), ("normals", normals)):
-        if t.ndim != 2 or t.shape[1] != 3:
-            raise ValueError(f"{name} must have shape (P, 3), got {tuple(t.shape)}")
-        if not t.is_floating_point():
-            raise ValueError(f"{name} must be floating point, got {t.dtype}")
-    if positions.shape[0] != normals.shape[0]:
-        raise ValueError(f"positions and normals differ in length: {positions.shape[0]} vs {normals.shape[0]}")
-    positions, normals = positions.to(torch.float64), normals.to(torch.float64)
-    for name, t in (("positions", positions), ("normals", normals)):
-        bad = ~torch.isfinite(t).all(1)
-        if bool(bad.any()):
-            i = int(torch.nonzero(bad)[0])
-            raise ValueError(f"{name}[{i}] is not finite: {t[i].tolist()}")
-    length = normals.norm(dim=1)
-    bad = length < 1e-12
-    if bool(bad.any()):
-        i = int(torch.nonzero(bad)[0])
-        raise ValueError(f"normals[{i}] has zero length: {normals[i].tolist()}")
-    return positions, normals / length[:, None]
 
 
 @kernel
@@ -147,6 +153,7 @@ def gather_irradiance(
     sequence: str = "halton",
     ray_epsilon: float = DEFAULT_RAY_EPSILON,
     tile_rays: int = 1 << 20,
+    progress: bool = True,
 ) -> GatherResult:
     """Estimate irradiance at P points with ``rays`` candidates each, drawn from a base sampler.
 
@@ -173,25 +180,28 @@ def gather_irradiance(
         max_candidates: cap on candidates per point with ``budget="traced"``.
         seed: seed of every random number used.
         sequence: ``"halton"`` or ``"random"``.
-        ray_epsilon: relative ray-origin offset (see :func:`~torch_affinity.scene.offset_origins`).
-        tile_rays: rays per tile.
+        ray_epsilon: absolute floor of the ray-origin offset (see :func:`~torch_affinity.scene.offset_origins`).
+        tile_rays: rays per tile (over points, and over the candidates of a point whose budget
+            alone exceeds it): memory stays bounded whatever the budget.
+        progress: show a progress bar on stderr when the gather runs longer than about 2 s.
 
     Returns:
         A :class:`GatherResult`.
 
     Raises:
-        ValueError: bad points (see :func:`check_points`) or ``rays < 1``.
+        ValueError: bad points (see :func:`~torch_affinity.validation.check_points`), a budget
+            that is not an integer in [1, MAX_RAYS], a bad seed, sequence, scene or sampler, or an
+            environment-only sampler on a scene with emitting meshes (biased: use ``mis``).
     """
-    if budget != "candidates" or isinstance(rays, torch.Tensor) or hasattr(sampler, "rule"):
+    if budget != "candidates" or isinstance(rays, (torch.Tensor, np.ndarray)) or hasattr(sampler, "rule"):
         from .adaptive import gather_adaptive
 
         return gather_adaptive(
             scene, positions, normals, sampler, rays, budget=budget, max_candidates=max_candidates,
-            seed=seed, sequence=sequence, ray_epsilon=ray_epsilon,
+            seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, progress=progress,
         )
-    positions, normals = check_points(positions, normals)
-    if rays < 1:
-        raise ValueError(f"rays must be at least 1, got {rays}")
+    positions, normals, rays, _ = check_gather_arguments(scene, positions, normals, sampler, rays, budget, max_candidates, seed, sequence, ray_epsilon)
+    tile_rays = check_int("tile_rays", tile_rays, 1)
     start_time = time.perf_counter()
     P, M, S = positions.shape[0], int(rays), sampler.rays_per_candidate
     seq = make_sequence(sequence, sampler.dims, seed)
@@ -199,18 +209,23 @@ def gather_irradiance(
     moments = _Moments(P)
     traced = torch.zeros(P, dtype=torch.int64)
     tile = max(1, tile_rays // (M * S))
-    for p0 in range(0, P, tile):
-        rows = torch.arange(p0, min(P, p0 + tile))
-        R = len(rows)
-        u = seq.sample(rows, torch.zeros_like(rows), M).reshape(-1, sampler.dims)  # (R*M, dims)
-        rec = sampler.sample(u, normals[rows, None].expand(R, M, 3).reshape(-1, 3))  # R*M*S rays
-        idx, counts = traced_rays(rec.weight, R)
-        o, d = traced_origins(origins[rows], counts), traced_directions(rec.wi, idx)
-        Le, weight = shade(scene, idx, o, d, rec.Le, rec.weight)
-        moments.add(rows, Le.view(R, M, S, 3), weight.view(R, M, S))
-        traced[rows] = counts
+    chunk = max(1, min(M, tile_rays // S))  # candidates per point per step (all of them unless one point exceeds the tile)
+    with progress_bar(P * M, "candidate", progress and P * M > PROGRESS_CANDIDATES) as bar:
+        for p0 in range(0, P, tile):
+            rows = torch.arange(p0, min(P, p0 + tile))
+            R = len(rows)
+            for c0 in range(0, M, chunk):
+                m = min(chunk, M - c0)
+                u = seq.sample(rows, torch.full_like(rows, c0), m).reshape(-1, sampler.dims)  # (R*m, dims)
+                rec = sampler.sample(u, normals[rows, None].expand(R, m, 3).reshape(-1, 3))  # R*m*S rays
+                idx, counts = traced_rays(rec.weight, R)
+                o, d = traced_origins(origins[rows], counts), traced_directions(rec.wi, idx)
+                Le, weight = shade(scene, idx, o, d, rec.Le, rec.weight)
+                moments.add(rows, Le.view(R, m, S, 3), weight.view(R, m, S))
+                traced[rows] += counts
+                bar.update(R * m)
     mean, var = moments.mean_and_variance()
-    return GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time)
+    return check_no_nan(GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time))
 
 
 def traced_rays(weight: torch.Tensor, groups: int = 1) -> tuple[torch.Tensor, torch.Tensor]:

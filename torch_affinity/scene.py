@@ -14,35 +14,48 @@ import numpy as np
 import torch
 import trimesh
 
-DEFAULT_RAY_EPSILON = 1e-4
-"""Ray origin offset along the normal, relative to the point's largest coordinate magnitude."""
+DEFAULT_RAY_EPSILON = 1e-5
+"""Absolute floor of the ray-origin offset along the normal (scene units)."""
+
+OFFSET_ULPS = 64
+"""Ray-origin offset in float32 ulps of the point's largest coordinate magnitude."""
 
 _MIN_CHUNK = 1 << 14
+
+MESH_FORMATS = (".ply", ".obj", ".glb", ".gltf", ".stl", ".off")
+"""Triangle-mesh file formats :meth:`Scene.from_file` reads."""
 
 
 def offset_origins(positions: torch.Tensor, normals: torch.Tensor, epsilon: float = DEFAULT_RAY_EPSILON) -> torch.Tensor:
     """Ray origins moved off the surface along the normal.
 
-    The offset is ``epsilon * max(1, max_k |p_k|)``: floating-point error of a hit point grows
-    with the magnitude of its own coordinates (pbrt-v4's ``OffsetRayOrigin``), not with the size
-    of the scene, so a 200-unit ground plane does not move shadow edges near the origin.
+    The offset is ``max(epsilon, OFFSET_ULPS * ulp32(max_k |p_k|))``: the floating-point error of a
+    float32 position is a few ulps of its own largest coordinate (pbrt-v4 offsets by its error
+    bound), so the offset grows with the magnitude of the point's coordinates, not with the size of
+    the scene (a 200-unit ground plane does not move shadow edges near the origin), and an occluder
+    1e-3 |p| above a point is found at any |p| (the offset is about 7.6e-6 |p|). ``epsilon`` is the
+    small absolute floor near the origin. The origin is rounded to float32 after offsetting.
 
     Args:
-        positions: (P, 3) shading points.
+        positions: (P, 3) shading points (coordinates at most
+            :data:`~torch_affinity.validation.MAX_COORDINATE`, checked by ``check_points``).
         normals: (P, 3) unit normals on the side the rays leave from.
-        epsilon: relative offset.
+        epsilon: absolute floor of the offset, in (0, :data:`~torch_affinity.validation.MAX_RAY_EPSILON`].
 
     Returns:
         (P, 3) float32 origins.
 
     Raises:
-        ValueError: ``epsilon`` is not finite and positive.
+        ValueError: ``epsilon`` is not finite and in range.
     """
-    if not (math.isfinite(epsilon) and epsilon > 0):
-        raise ValueError(f"ray epsilon must be finite and positive, got {epsilon}")
+    from .validation import check_ray_epsilon
+
+    epsilon = check_ray_epsilon(epsilon, "ray epsilon")
     p = positions.to(torch.float64)
-    scale = p.abs().amax(-1, keepdim=True).clamp_min(1.0)
-    return (p + normals.to(torch.float64) * (epsilon * scale)).to(torch.float32)
+    magnitude = p.abs().amax(-1, keepdim=True).to(torch.float32)
+    ulp = (torch.nextafter(magnitude, torch.tensor(math.inf)) - magnitude).to(torch.float64)
+    offset = (OFFSET_ULPS * ulp).clamp_min(epsilon)
+    return (p + normals.to(torch.float64) * offset).to(torch.float32)
 
 
 class Scene:
@@ -71,28 +84,24 @@ class Scene:
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
-        vertices = np.ascontiguousarray(vertices, dtype=np.float32)
-        faces = np.ascontiguousarray(faces, dtype=np.int32)
-        if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
-            raise ValueError(f"mesh needs vertices (V, 3) and faces (F, 3), got {vertices.shape} and {faces.shape}")
-        if len(faces) == 0:
-            raise ValueError("mesh is empty: it has no faces")
-        if not np.isfinite(vertices).all():
-            raise ValueError("mesh has non-finite vertex coordinates")
-        if faces.min() < 0 or faces.max() >= len(vertices):
-            raise ValueError(f"mesh faces index vertices outside 0..{len(vertices) - 1}")
+        from .validation import check_mesh_arrays, check_mesh_radiance, check_threads
+
+        vertices, faces = check_mesh_arrays(vertices, faces)
         tri = vertices[faces]
         area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
         if not (area2 > 0).any():
             raise ValueError("mesh is degenerate: every triangle has zero area")
         self.vertices, self.faces = vertices, faces
-        self.mesh_ids = np.zeros(len(faces), np.int64) if mesh_ids is None else np.asarray(mesh_ids, np.int64)
+        if mesh_ids is None:
+            self.mesh_ids = np.zeros(len(faces), np.int64)
+        else:
+            ids = np.asarray(mesh_ids)
+            if ids.shape != (len(faces),) or ids.dtype.kind not in "iu" or int(ids.min()) < 0:
+                raise ValueError(f"mesh_ids must be ({len(faces)},) non-negative integers, one per face, got {ids.dtype} of shape {ids.shape}")
+            self.mesh_ids = ids.astype(np.int64)
         n_meshes = int(self.mesh_ids.max()) + 1
-        if radiance is None:
-            radiance = np.zeros((n_meshes, 3), np.float32)
-        radiance = np.asarray(radiance, np.float32).reshape(-1, 3)
-        if len(radiance) != n_meshes or not np.isfinite(radiance).all() or (radiance < 0).any():
-            raise ValueError(f"occluder radiance must be {n_meshes} finite non-negative RGB triples, got {radiance.tolist()}")
+        radiance = np.zeros((n_meshes, 3), np.float32) if radiance is None else check_mesh_radiance(radiance, n_meshes)
+        threads = check_threads(threads)
         self.radiance = torch.from_numpy(radiance)
         self.emissive = bool((radiance > 0).any())
         self._face_radiance = self.radiance[torch.from_numpy(self.mesh_ids)]
@@ -129,21 +138,31 @@ class Scene:
 
     @classmethod
     def from_file(cls, path: str | os.PathLike, radiance: np.ndarray | None = None, threads: int | None = None) -> "Scene":
-        """Load a ``.ply``, ``.obj``, ``.glb`` (or any trimesh format) file; a multi-part scene is merged.
+        """Load a mesh file of one of :data:`MESH_FORMATS`; a multi-part scene is merged.
+
+        The file is read without trimesh's processing, so its vertices are checked as stored: a
+        NaN vertex is an error, not a silently dropped face.
 
         Raises:
             FileNotFoundError: the file does not exist.
-            ValueError: it cannot be read as a mesh, or the mesh is empty or degenerate.
+            ValueError: an unsupported format, a file that cannot be read as a mesh, or a mesh
+                that is empty, degenerate or has non-finite vertices (the message names the file).
         """
         path = os.fspath(path)
         if not os.path.isfile(path):
             raise FileNotFoundError(f"mesh file not found: {path}")
+        suffix = os.path.splitext(path)[1].lower()
+        if suffix not in MESH_FORMATS:
+            raise ValueError(f"{path}: unsupported mesh format {suffix or '(no extension)'!r}: expected one of {', '.join(MESH_FORMATS)}")
+        if os.path.getsize(path) == 0:
+            raise ValueError(f"{path}: mesh file is empty (0 bytes)")
         try:
-            loaded = trimesh.load(path, force="scene")
+            loaded = trimesh.load(path, force="scene", process=False)
+            geometry = [m for m in loaded.dump() if isinstance(m, trimesh.Trimesh)]
         except Exception as err:  # trimesh raises many types for unreadable files
-            raise ValueError(f"cannot read mesh {path}: {err}") from None
+            raise ValueError(f"cannot read mesh {path}: {type(err).__name__}: {err}") from None
         try:
-            return cls.from_trimesh(loaded, radiance, threads)
+            return cls.from_trimesh(geometry, radiance, threads)
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from None
 

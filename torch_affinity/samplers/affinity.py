@@ -138,12 +138,11 @@ class EfficiencyRule:
     """Variance x cost optimal acceptance per cell, with a pseudo-ray prior (module docstring)."""
 
     def __init__(self, height: int, floor: float, candidate_cost: float, prior: float) -> None:
-        if not 0.0 < floor <= 1.0:
-            raise ValueError(f"floor must be in (0, 1], got {floor}")
-        if not candidate_cost >= 0.0:
-            raise ValueError(f"candidate_cost must be >= 0, got {candidate_cost}")
-        if not prior > 0.0:
-            raise ValueError(f"prior must be > 0 for the efficient rule, got {prior}")
+        from ..validation import check_float
+
+        floor = check_float("floor", floor, 0.0, 1.0, low_open=True)
+        candidate_cost = check_float("candidate_cost", candidate_cost, 0.0)
+        prior = check_float("prior (efficient rule)", prior, 0.0, low_open=True)
         self.height, self.floor, self.prior = height, float(floor), float(prior)
         self.cost = 1.0 + float(candidate_cost)  # of a traced candidate, in rays
         self.map: AffinityMap | None = None  # per cell: sum u^2 / a, sum 1 / a, sum u_pred^2 / a
@@ -227,22 +226,38 @@ class AffinitySampler:
         floor: float = 0.1,
         candidate_cost: float = 0.25,
     ) -> None:
+        from ..validation import MAX_MAP_LEVELS, MAX_MAP_RESOLUTION, MAX_ROUND, check_choice, check_float, check_int
+
+        if not hasattr(base, "sample") or not hasattr(base, "dims"):
+            raise ValueError(f"the affinity sampler's base must be a direction sampler, got {type(base).__name__}")
         if getattr(base, "rays_per_candidate", 1) != 1:
-            raise ValueError("the affinity sampler needs a base sampler with one ray per candidate")
-        if round_size < 1:
-            raise ValueError(f"round_size must be >= 1, got {round_size}")
-        if not (math.isfinite(tol) and tol >= 0):
-            raise ValueError(f"tol must be finite and >= 0, got {tol}")
+            raise ValueError("the affinity sampler needs a base sampler with one ray per candidate (not mis-power)")
+        rule = check_choice("rule", rule, ("efficient", "paper"))
+        round_size = check_int("round_size", round_size, 1, MAX_ROUND)
+        if resolution is not None:
+            resolution = check_int("resolution", resolution, 1, MAX_MAP_RESOLUTION)
+        if levels is not None:
+            levels = check_int("levels", levels, 1, MAX_MAP_LEVELS)
+        tol = check_float("tol", tol, 0.0, 1e12)
+        floor = check_float("floor", floor, 0.0, 1.0, low_open=True)
+        candidate_cost = check_float("candidate_cost", candidate_cost, 0.0, 1e6)
+        if prior is not None:
+            prior = check_float("prior", prior, 0.0, 1e9, low_open=rule == "efficient")
         self.base, self.rule_name, self.round_size = base, rule, int(round_size)
         self.dims, self.rays_per_candidate = base.dims, 1
         if rule == "paper":
             self.rule = PaperRule(resolution or 16, levels or 5, tol, 1.0 if prior is None else prior, rating or luminance_ratio)
-        elif rule == "efficient":
-            if levels not in (None, 1):
-                raise ValueError("the efficient rule uses one map level")
-            self.rule = EfficiencyRule(resolution or 32, floor, candidate_cost, 4.0 if prior is None else prior)
         else:
-            raise ValueError(f"unknown acceptance rule {rule!r}: expected 'efficient' or 'paper'")
+            if levels not in (None, 1):
+                raise ValueError(f"levels applies to the paper rule only: the efficient rule uses one map level, got levels={levels}")
+            self.rule = EfficiencyRule(resolution or 32, floor, candidate_cost, 4.0 if prior is None else prior)
+        self.resolution = self.rule.height
+
+    def map_bytes_per_point(self) -> int:
+        """Bytes of one point's affinity map (every level, every channel)."""
+        levels = getattr(self.rule, "levels", 1)
+        channels = 2 * 8 + 4 + (8 if isinstance(self.rule, EfficiencyRule) else 0)  # sums, epoch, extra
+        return sum(2 * max(1, self.rule.height >> k) ** 2 for k in range(levels)) * channels + 64
 
     def sample(self, u: torch.Tensor, n: torch.Tensor):
         """The base sampler's candidates (the roulette happens in the gather)."""

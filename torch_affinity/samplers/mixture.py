@@ -33,8 +33,9 @@ class MixtureSampler:
     rays_per_candidate = 1
 
     def __init__(self, a, b, fraction: float = 0.5) -> None:
-        if not 0.0 <= fraction <= 1.0:
-            raise ValueError(f"mixing fraction must be in [0, 1], got {fraction}")
+        from ..validation import check_float
+
+        fraction = check_float("mixing fraction", fraction, 0.0, 1.0)
         if getattr(a, "total", 1.0) == 0.0:
             fraction = 0.0
         if getattr(b, "total", 1.0) == 0.0:

@@ -1,0 +1,36 @@
+"""Samplers by name, as the command line and scene files spell them."""
+
+from __future__ import annotations
+
+from ..envmap import EnvironmentMap
+from ..validation import check_choice, check_float
+from .cosine import CosineSampler
+from .environment import EnvironmentSampler
+from .mixture import MixtureSampler, PowerMISSampler
+
+BASE_SAMPLERS = ("env", "cosine", "mis")
+"""Base samplers (one ray per candidate): usable alone or under ``affinity``."""
+
+SAMPLERS = (*BASE_SAMPLERS, "mis-power", "affinity")
+"""Every sampler name."""
+
+
+def make_base_sampler(name: str, env: EnvironmentMap, mis_fraction: float = 0.5):
+    """The sampler ``env``, ``cosine``, ``mis`` (one-sample mixture of env and cosine with
+    probability ``mis_fraction`` of env) or ``mis-power`` for a map.
+
+    Raises:
+        ValueError: an unknown name, or ``mis_fraction`` outside (0, 1).
+    """
+    check_choice("sampler", name, (*BASE_SAMPLERS, "mis-power"))
+    if name == "env":
+        return EnvironmentSampler(env)
+    if name == "cosine":
+        return CosineSampler(env)
+    if name == "mis":
+        fraction = check_float("mis fraction", mis_fraction, 0.0, 1.0, low_open=True, high_open=True)
+        return MixtureSampler(EnvironmentSampler(env), CosineSampler(env), fraction)
+    return PowerMISSampler(EnvironmentSampler(env), CosineSampler(env))
+
+
+__all__ = ["BASE_SAMPLERS", "SAMPLERS", "make_base_sampler"]
