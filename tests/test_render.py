@@ -375,7 +375,7 @@ height = 12
 
 [sampler]
 name = "affinity"
-base = "env"
+base = "mis"
 rays = 8
 seed = 0
 """
@@ -407,7 +407,7 @@ def test_scene_file_loads(assets: Path, tmp_path: Path, monkeypatch) -> None:
     assert desc.environment_file == assets / "maps" / "sky.exr"
     assert desc.env.height == 8 and desc.env.width == 16
     assert desc.camera == PinholeCamera((0, -6, 2), (0, 0, 0.5), (0, 0, 1), 40.0, 16, 12)
-    assert (desc.sampler.name, desc.sampler.base, desc.sampler.rays, desc.sampler.seed) == ("affinity", "env", 8, 0)
+    assert (desc.sampler.name, desc.sampler.base, desc.sampler.rays, desc.sampler.seed) == ("affinity", "mis", 8, 0)
     assert (desc.sampler.rule, desc.sampler.budget) == ("efficient", "candidates")
     # Mesh ids: the glb's two parts (0, 1) share the first entry's albedo; the lamp is id 2.
     scene = desc.scene
@@ -473,7 +473,7 @@ BROKEN = [
     (edit('[[mesh]]\nfile = "lamp.ply"', '[[mesh]]\nalbedo = [0.5, 0.5, 0.5]'), ValueError, "mesh[1].file is missing"),
     (edit('[[mesh]]\nfile = "scene.glb"\nalbedo = [0.2, 0.4, 0.6]\n\n[[mesh]]\nfile = "lamp.ply"\nradiance = [5.0, 4.0, 3.0]\n', '[mesh]\nfile = "scene.glb"\n'), ValueError, "mesh must be an array of tables"),
     (edit('name = "affinity"', 'name = "magic"'), ValueError, "sampler.name must be one of"),
-    (edit('base = "env"', 'base = "affinity"'), ValueError, "sampler.base must be one of"),
+    (edit('base = "mis"', 'base = "affinity"'), ValueError, "sampler.base must be one of"),
     (edit("rays = 8", "rays = 0"), ValueError, "sampler.rays must be at least 1"),
     (edit("rays = 8", "rays = 1.5"), ValueError, "sampler.rays must be an integer"),
     (edit("seed = 0", 'seed = "x"'), ValueError, "sampler.seed must be an integer"),
@@ -511,7 +511,7 @@ def test_cli_render_end_to_end(assets: Path, tmp_path: Path, capsys) -> None:
     assert set(channels) == EXR_CHANNELS and channels["R"].shape == (12, 16)
     header = read_exr_header(out)
     assert header["torch_affinity.rays"] == "4" and header["torch_affinity.seed"] == "3"  # overridden
-    assert header["torch_affinity.sampler"] == "affinity" and header["torch_affinity.base"] == "env"
+    assert header["torch_affinity.sampler"] == "affinity" and header["torch_affinity.base"] == "mis"
     assert header["torch_affinity.scene"] == str(scene_file)
     # The same render in-process gives the same image; the preview is its sRGB encoding.
     desc = load_scene_file(scene_file)

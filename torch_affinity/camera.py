@@ -43,7 +43,8 @@ class PinholeCamera:
     Raises:
         ValueError: non-finite vectors, ``look_at == position``, a zero-length ``up`` or one
             parallel to the view direction, ``fov_deg`` outside (0, 180), or a size that is not
-            a positive integer. Each message names the parameter.
+            a positive integer up to 32768, or an image whose render would need more than
+            :data:`~torch_affinity.validation.MEMORY_LIMIT` bytes. Each message names the parameter.
     """
 
     position: tuple[float, float, float]
@@ -56,11 +57,16 @@ class PinholeCamera:
     def __post_init__(self) -> None:
         for name in ("position", "look_at", "up"):
             object.__setattr__(self, name, _vector(name, getattr(self, name)))
+        from .validation import IMAGE_BYTES_PER_PIXEL, MAX_IMAGE_SIDE, MEMORY_LIMIT, check_int
+
         for name in ("width", "height"):
-            size = getattr(self, name)
-            if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < 1:
-                raise ValueError(f"camera {name} must be a positive integer, got {size!r}")
-            object.__setattr__(self, name, int(size))
+            object.__setattr__(self, name, check_int(f"camera {name}", getattr(self, name), maximum=MAX_IMAGE_SIDE, positive=True))
+        need = self.width * self.height * IMAGE_BYTES_PER_PIXEL
+        if need > MEMORY_LIMIT:
+            raise ValueError(
+                f"camera of {self.width}x{self.height} pixels needs about {need / 2**30:.1f} GiB to render, "
+                f"more than the limit of {MEMORY_LIMIT / 2**30:.0f} GiB: lower width or height"
+            )
         fov = self.fov_deg
         if isinstance(fov, bool) or not isinstance(fov, (int, float, np.number)) or not (0.0 < float(fov) < 180.0):
             raise ValueError(f"camera fov must be in (0, 180) degrees, got {fov!r}")

@@ -14,9 +14,15 @@ and the result does not depend on the order or place items are rendered in. EXR 
 timings (``torch_affinity.seconds`` is written as 0), so files are identical byte for byte.
 
 Resume: ``manifest.json`` is rewritten atomically (temporary file + ``os.replace``) after every
-finished item. An item counts as done when the manifest records it with the same parameters and
-its file exists with the recorded SHA-256; done items are skipped. EXR files are themselves
-written atomically; leftover temporary files of an interrupted run are removed.
+finished item. Each item is keyed on ``inputs``, the SHA-256 of the scene file's bytes and of
+every file it references (map, meshes) (:func:`input_digest`), plus its settings (rays, seed,
+camera, path). An item counts as done when the manifest records it with the same key and its
+file exists with the recorded SHA-256; done items are skipped, stale ones (an edited scene file,
+a changed map or mesh) are rendered again. Files the previous manifest recorded that no longer
+belong to the dataset (a changed ``--noisy``) are removed and listed in
+:attr:`Manifest.removed`. EXR files are themselves written atomically; leftover temporary files
+of an interrupted run are removed. Nothing is written (no directory, no manifest) before the
+first item has been rendered.
 
 Scale-out: with ``scheduler`` (a ``tcp://host:port`` address or a ``distributed.Client``) every
 item is one Dask task whose inputs are plain data (:class:`Item`); each worker process loads the
@@ -54,6 +60,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from .camera import PinholeCamera
 from .scenefile import SceneDescription, load_scene_file
+from .validation import MAX_IMAGE_SIDE, check_int
 
 MANIFEST_NAME = "manifest.json"
 MANIFEST_VERSION = 1
@@ -124,6 +131,7 @@ class Item:
         rays: candidates per pixel; seed: derived seed of the gather.
         camera: camera parameters (``position``, ``look_at``, ``up``, ``fov``, ``width``, ``height``).
         path: output file relative to the output directory (``/``-separated).
+        inputs: :func:`input_digest` of the scene file when the item was built.
     """
 
     scene_file: str
@@ -134,11 +142,12 @@ class Item:
     seed: int
     camera: dict[str, Any] = field(hash=False)
     path: str
+    inputs: str = ""
 
     def record(self) -> dict[str, Any]:
         """The fields of the manifest entry that identify this item (compared on resume)."""
         return {"scene": self.scene, "view": self.view, "kind": self.kind, "rays": self.rays, "seed": self.seed,
-                "path": self.path, "scene_file": self.scene_file, "camera": self.camera}
+                "path": self.path, "scene_file": self.scene_file, "camera": self.camera, "inputs": self.inputs}
 
 
 @dataclass
@@ -150,12 +159,14 @@ class Manifest:
         base_seed: the base seed items' seeds were derived from.
         items: one dict per item (see :meth:`Item.record`, plus ``sha256`` and ``settings``), in job order.
         rendered: how many items this run rendered (the others were already done).
+        removed: paths (relative to ``out_dir``) of outdated files this run removed.
     """
 
     out_dir: Path
     base_seed: int
     items: list[dict[str, Any]]
     rendered: int = 0
+    removed: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         return {"version": MANIFEST_VERSION, "base_seed": self.base_seed, "items": self.items}
@@ -177,12 +188,6 @@ def _check_name(what: str, name: object) -> str:
     return name
 
 
-def _check_rays(what: str, rays: object) -> int:
-    if isinstance(rays, bool) or not isinstance(rays, int) or rays < 1:
-        raise ValueError(f"{what} must be a positive integer, got {rays!r}")
-    return rays
-
-
 def _camera_dict(camera: PinholeCamera) -> dict[str, Any]:
     return {"position": list(camera.position), "look_at": list(camera.look_at), "up": list(camera.up),
             "fov": camera.fov_deg, "width": camera.width, "height": camera.height}
@@ -193,10 +198,47 @@ def _camera_from_dict(data: dict[str, Any]) -> PinholeCamera:
                          fov_deg=data["fov"], width=data["width"], height=data["height"])
 
 
+def input_digest(path: str | os.PathLike) -> str:
+    """SHA-256 over the bytes of a scene file and of every file it references (map, meshes).
+
+    References are read from the file's ``environment.file`` and ``mesh[*].file`` keys; a file
+    that cannot be parsed or a missing reference is hashed as what is there (the loader then
+    reports the problem).
+    """
+    import tomllib
+
+    path = Path(path)
+    digest = hashlib.sha256()
+    digest.update(sha256_file(path).encode())
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError):
+        return digest.hexdigest()
+    files = []
+    if isinstance(data.get("environment"), dict):
+        files.append(data["environment"].get("file"))
+    if isinstance(data.get("mesh"), list):
+        files += [m.get("file") for m in data["mesh"] if isinstance(m, dict)]
+    for name in files:
+        digest.update(b"\0" + str(name).encode())
+        ref = path.parent / name if isinstance(name, str) and name else None
+        digest.update(sha256_file(ref).encode() if ref is not None and ref.is_file() else b"missing")
+    return digest.hexdigest()
+
+
 @functools.lru_cache(maxsize=8)
-def load_scene_cached(path: str) -> SceneDescription:
-    """:func:`load_scene_file` cached per process by absolute path (each Dask worker builds its own Embree scene)."""
+def _load_scene_version(path: str, digest: str) -> SceneDescription:
     return load_scene_file(path)
+
+
+def load_scene_cached(path: str) -> SceneDescription:
+    """:func:`load_scene_file` cached per process by absolute path and :func:`input_digest`
+    (each Dask worker builds its own Embree scene; an edited file is loaded again)."""
+    return _load_scene_version(path, input_digest(path))
+
+
+load_scene_cached.cache_clear = _load_scene_version.cache_clear  # type: ignore[attr-defined]
 
 
 def build_items(jobs: Sequence[Job], noisy_rays: Sequence[int], target_rays: int, seed: int) -> list[Item]:
@@ -208,12 +250,17 @@ def build_items(jobs: Sequence[Job], noisy_rays: Sequence[int], target_rays: int
         ValueError: bad budgets, names, duplicate scene or view names, or a bad view camera.
         FileNotFoundError: a missing scene file (or a file it names).
     """
-    noisy = [_check_rays("noisy rays", r) for r in noisy_rays]
+    from .validation import MAX_RAYS, check_int, check_seed
+
+    noisy = [check_int("noisy rays", r, maximum=MAX_RAYS, positive=True) for r in noisy_rays]
+    if not noisy:
+        raise ValueError("noisy rays: give at least one budget")
     if len(set(noisy)) != len(noisy):
         raise ValueError(f"noisy rays must be distinct, got {list(noisy)}")
-    _check_rays("target rays", target_rays)
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise ValueError(f"seed must be an integer, got {seed!r}")
+    check_int("target rays", target_rays, maximum=MAX_RAYS, positive=True)
+    if target_rays <= max(noisy):
+        raise ValueError(f"target rays ({target_rays}) must exceed every noisy budget (largest {max(noisy)})")
+    check_seed(seed)
     if not jobs:
         raise ValueError("no jobs given")
     items: list[Item] = []
@@ -226,7 +273,8 @@ def build_items(jobs: Sequence[Job], noisy_rays: Sequence[int], target_rays: int
         if scene_name in scene_names:
             raise ValueError(f"scene name {scene_name!r} is used twice ({scene_names[scene_name]} and {scene_file}); give the jobs distinct names")
         scene_names[scene_name] = scene_file
-        description = load_scene_cached(scene_file)
+        inputs = input_digest(scene_file)
+        description = _load_scene_version(scene_file, inputs)
         views = list(job.views) or [View("default")]
         seen: set[str] = set()
         for view in views:
@@ -243,7 +291,7 @@ def build_items(jobs: Sequence[Job], noisy_rays: Sequence[int], target_rays: int
                 items.append(Item(
                     scene_file=scene_file, scene=scene_name, view=view_name, kind=kind, rays=rays,
                     seed=derive_seed(seed, scene_name, view_name, kind, rays), camera=camera,
-                    path=f"{scene_name}/{view_name}/{file}",
+                    path=f"{scene_name}/{view_name}/{file}", inputs=inputs,
                 ))
     return items
 
@@ -275,7 +323,7 @@ def _parse_view(where: str, data: object) -> View:
         kwargs["fov"] = float(fov)
     for key in ("width", "height"):
         if key in data:
-            kwargs[key] = _check_rays(f"{where}.{key}", data[key])
+            kwargs[key] = check_int(f"{where}.{key}", data[key], maximum=MAX_IMAGE_SIDE, positive=True)
     return View(**kwargs)
 
 
@@ -364,20 +412,23 @@ def render_item(item: Item, out_dir: str) -> str:
     """
     from .render import render, write_image_exr
 
-    description = load_scene_cached(item.scene_file)
+    digest = input_digest(item.scene_file)
+    if item.inputs and digest != item.inputs:
+        raise ValueError(f"{item.scene_file} (or a file it references) changed after the items were built; run generate again")
+    description = _load_scene_version(item.scene_file, digest)
     settings = item_settings(item, description)
     sampler = description.sampler
     image = render(
         description.scene, description.env, _camera_from_dict(item.camera), sampler.build(description.env),
-        item.rays, description.albedo, seed=item.seed, budget=sampler.budget,
+        item.rays, description.albedo, seed=item.seed, budget=sampler.budget, progress=False,
     )
     image = dataclasses.replace(image, seconds=0.0)
     target = os.path.join(out_dir, *item.path.split("/"))
-    os.makedirs(os.path.dirname(target), exist_ok=True)
     try:
+        os.makedirs(os.path.dirname(target), exist_ok=True)
         write_image_exr(target, image, settings)
-    except RuntimeError as err:  # the OpenEXR bindings' write errors
-        raise OSError(f"cannot write {target}: {err}") from None
+    except (RuntimeError, OSError) as err:  # the OpenEXR bindings' write errors are RuntimeErrors
+        raise OSError(f"cannot write {target}: {getattr(err, 'strerror', None) or err}") from None
     return sha256_file(target)
 
 
@@ -389,7 +440,8 @@ def _render_task(item: Item, out_dir: str) -> str:
 def _item_from_entry(entry: dict[str, Any]) -> Item:
     try:
         return Item(scene_file=entry["scene_file"], scene=entry["scene"], view=entry["view"], kind=entry["kind"],
-                    rays=int(entry["rays"]), seed=int(entry["seed"]), camera=dict(entry["camera"]), path=entry["path"])
+                    rays=int(entry["rays"]), seed=int(entry["seed"]), camera=dict(entry["camera"]), path=entry["path"],
+                    inputs=str(entry.get("inputs", "")))
     except (KeyError, TypeError) as err:
         raise ValueError(f"not a manifest entry (missing or bad field {err})") from None
 
@@ -419,7 +471,10 @@ def regenerate_item(entry: dict[str, Any], out_dir: str | os.PathLike, path: str
 def write_json_atomic(path: str | os.PathLike, data: object) -> None:
     """Write JSON to a temporary file beside ``path``, fsync it, then ``os.replace`` it onto ``path``."""
     directory, name = os.path.split(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=f".{name}.tmp-", suffix=".json", dir=directory)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{name}.tmp-", suffix=".json", dir=directory)
+    except OSError as err:
+        raise OSError(f"cannot write {path}: {err.strerror or err}") from None
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             json.dump(data, fh, indent=1, sort_keys=True)
@@ -454,6 +509,15 @@ def _previous_entries(out_dir: Path) -> dict[str, dict[str, Any]]:
         return {e["path"]: e for e in data["items"] if isinstance(e, dict) and "path" in e}
     except (OSError, ValueError, KeyError, TypeError):
         return {}
+
+
+def _inside(root: Path, path: Path) -> bool:
+    """Whether ``path`` lies under ``root`` (manifest paths are never trusted to stay inside)."""
+    try:
+        path.resolve().relative_to(root)
+    except ValueError:
+        return False
+    return True
 
 
 def _is_done(item: Item, entry: dict[str, Any] | None, out_dir: Path) -> bool:
@@ -512,15 +576,24 @@ def generate_dataset(
     jobs = list(jobs)
     items = build_items(jobs, list(noisy_rays), target_rays, seed)
     out = Path(out_dir).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    _remove_temporaries(out)
-    previous = _previous_entries(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"output directory is a file: {out}")
+    existed = out.is_dir()
+    if existed:
+        _remove_temporaries(out)
+    previous = _previous_entries(out) if existed else {}
     done: dict[str, dict[str, Any]] = {}
     for item in items:
         entry = previous.get(item.path)
         if _is_done(item, entry, out):
             done[item.path] = entry
     manifest = Manifest(out, seed, [])
+    wanted = {item.path for item in items}
+    for path in sorted(set(previous) - wanted):  # recorded by an earlier run, no longer part of the dataset
+        target = out / path
+        if _inside(out, target) and target.is_file():
+            target.unlink()
+            manifest.removed.append(path)
 
     def finish(item: Item, sha: str) -> None:
         done[item.path] = {**item.record(), "sha256": sha, "settings": item_settings(item)}
@@ -530,7 +603,8 @@ def generate_dataset(
 
     todo = [item for item in items if item.path not in done]
     manifest.items = [done[i.path] for i in items if i.path in done]
-    write_json_atomic(out / MANIFEST_NAME, manifest.to_json())
+    if existed and (MANIFEST_NAME in os.listdir(out) or manifest.items):
+        write_json_atomic(out / MANIFEST_NAME, manifest.to_json())  # drop stale entries now
     with tqdm(total=len(items), initial=len(items) - len(todo), unit="image", disable=not progress, desc="dataset") as bar:
         if scheduler is None:
             for item in todo:

@@ -83,7 +83,9 @@ class EnvironmentMap:
     """
 
     def __init__(self, radiance: torch.Tensor | np.ndarray, to_world: torch.Tensor | None = None) -> None:
-        radiance = torch.as_tensor(radiance)
+        from .validation import check_tensor
+
+        radiance = check_tensor("environment map", radiance)
         if not radiance.is_floating_point():
             raise ValueError(f"environment map must hold floats, got {radiance.dtype}")
         check_radiance(radiance)
@@ -106,7 +108,14 @@ class EnvironmentMap:
         """
         from .exr import read_rgb_exr
 
-        rgb = read_rgb_exr(path)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"environment map not found: {os.fspath(path)}")
+        try:
+            rgb = read_rgb_exr(path)
+        except ValueError as err:
+            if "Unable to open" in str(err):  # the bindings' message for a truncated or corrupt file
+                raise ValueError(f"{os.fspath(path)}: environment map is truncated or corrupt (OpenEXR cannot read it)") from None
+            raise
         try:
             return cls(torch.from_numpy(rgb), rotation_to_world(up, rotate_deg))
         except ValueError as err:
@@ -114,9 +123,21 @@ class EnvironmentMap:
 
     @classmethod
     def constant(cls, L: float | tuple[float, float, float], height: int = 8, width: int | None = None) -> "EnvironmentMap":
-        """A map of constant radiance ``L`` (a scalar or an RGB triple)."""
-        rgb = torch.tensor(L if isinstance(L, tuple) else (L, L, L), dtype=torch.float32)
-        return cls(rgb.expand(height, width or 2 * height, 3).clone())
+        """A map of constant radiance ``L`` (a scalar or an RGB triple: tuple, list or array) of
+        ``height`` x ``width`` (default ``2 * height``) pixels.
+
+        Raises:
+            ValueError: ``L`` is not one or three finite non-negative numbers, or a bad size.
+        """
+        from .validation import check_float, check_int, check_rgb
+
+        if np.ndim(L) == 0 and not isinstance(L, (str, bytes)):
+            rgb = (check_float("constant radiance", L.item() if hasattr(L, "item") else L, 0.0),) * 3
+        else:
+            rgb = check_rgb("constant radiance", [x.item() if hasattr(x, "item") else x for x in L] if hasattr(L, "__iter__") and not isinstance(L, (str, bytes)) else L)
+        height = check_int("height", height, 1, 1 << 15)
+        width = 2 * height if width is None else check_int("width", width, 1, 1 << 16)
+        return cls(torch.tensor(rgb, dtype=torch.float32).expand(height, width, 3).clone())
 
     @property
     def is_black(self) -> bool:

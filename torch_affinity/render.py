@@ -98,6 +98,7 @@ def render(
     max_candidates: int | None = None,
     sequence: str = "halton",
     ray_epsilon: float = DEFAULT_RAY_EPSILON,
+    progress: bool = True,
 ) -> Image:
     """Render an image: primary hits, then one batched gather over every reflecting pixel.
 
@@ -112,17 +113,24 @@ def render(
         albedo: (n_meshes, 3) albedo in [0, 1] per :attr:`Scene.mesh_ids` id, or ``None``
             for :data:`DEFAULT_ALBEDO` grey.
         seed: seed of the gather.
-        budget, max_candidates, sequence, ray_epsilon: passed to
+        budget, max_candidates, sequence, ray_epsilon, progress: passed to
             :func:`~torch_affinity.gather.gather_irradiance`.
 
     Returns:
         An :class:`Image` of ``camera.height`` x ``camera.width`` pixels.
 
     Raises:
-        ValueError: a bad ``albedo`` or ``rays < 1`` (and the gather's own errors).
+        ValueError: a bad ``albedo``, ``rays`` or argument type (and the gather's own errors).
     """
-    if rays < 1:
-        raise ValueError(f"rays must be at least 1, got {rays}")
+    from .validation import check_rays, check_scene_and_sampler, check_seed
+
+    if not isinstance(env, EnvironmentMap):
+        raise ValueError(f"env must be an EnvironmentMap, got {type(env).__name__}")
+    if not isinstance(camera, PinholeCamera):
+        raise ValueError(f"camera must be a PinholeCamera, got {type(camera).__name__}")
+    check_scene_and_sampler(scene, sampler)
+    rays = check_rays(rays, 1)
+    check_seed(seed)
     start = time.perf_counter()
     n_meshes = 0 if scene is None else int(scene.radiance.shape[0])
     mesh_albedo = check_albedo(albedo, n_meshes)
@@ -146,12 +154,13 @@ def render(
         if bool(reflecting.any()):
             result = gather_irradiance(
                 scene, hits.position[reflecting], hits.normal[reflecting], sampler, rays, budget=budget,
-                max_candidates=max_candidates, seed=seed, sequence=sequence, ray_epsilon=ray_epsilon,
+                max_candidates=max_candidates, seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, progress=progress,
             )
             a = pixel_albedo[reflecting]
             irradiance[reflecting] = result.irradiance
             rgb[reflecting] = a * result.irradiance / math.pi
-            variance[reflecting] = a * a / (math.pi * math.pi) * result.variance
+            # A zero albedo channel reflects nothing, exactly: variance 0, not 0 x inf = NaN.
+            variance[reflecting] = torch.where(a > 0, a * a / (math.pi * math.pi) * result.variance, 0.0)
             traced[reflecting] = result.traced
             candidates[reflecting] = result.candidates
     H, W = camera.height, camera.width

@@ -22,11 +22,18 @@ Example (relative paths are relative to the scene file)::
 
     [sampler]                 # optional; every key has a default
     name = "affinity"         # env | cosine | mis | mis-power | affinity (default affinity)
-    base = "env"              # base sampler of affinity: env | cosine | mis (default env)
+    base = "env"              # base sampler of affinity: env | cosine | mis (default env, or mis
+                              # when a mesh emits)
     rule = "efficient"        # acceptance rule of affinity: efficient | paper (default efficient)
     budget = "candidates"     # candidates | traced | predicted (default candidates)
     rays = 64                 # candidates per pixel (default 64)
     seed = 0                  # default 0
+
+Emitting meshes: an environment-only sampler (``env``, or ``affinity`` over ``env``) never
+draws the directions of an emitting mesh in front of a dark part of the map, so its estimate is
+biased (exactly 0 under a black map). When a mesh emits, the default base is therefore the
+one-sample mixture ``mis``, and rendering with an explicit ``name = "env"`` or ``base = "env"``
+is refused (by :func:`~torch_affinity.gather_irradiance`).
 
 Every field is checked; an error names the file and the field (``ValueError``, or
 ``FileNotFoundError`` for a missing referenced file). The file is parsed with :mod:`tomllib`
@@ -35,6 +42,7 @@ Every field is checked; an error names the file and the field (``ValueError``, o
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from dataclasses import asdict, dataclass
@@ -43,11 +51,12 @@ from pathlib import Path
 import numpy as np
 
 from .camera import PinholeCamera
-from .cli import BASE_SAMPLERS, make_base_sampler
 from .envmap import EnvironmentMap
 from .render import DEFAULT_ALBEDO
 from .samplers import AffinitySampler
+from .samplers.build import BASE_SAMPLERS, SAMPLERS, make_base_sampler
 from .scene import Scene
+from .validation import FLOAT32_MAX, MAX_RAYS, check_float, check_int
 
 try:
     import tomllib
@@ -57,7 +66,6 @@ except ModuleNotFoundError:  # Python 3.10: the same parser as a package
     except ModuleNotFoundError:
         tomllib = None
 
-SAMPLERS = (*BASE_SAMPLERS, "mis-power", "affinity")
 RULES = ("efficient", "paper")
 BUDGETS = ("candidates", "traced", "predicted")
 
@@ -85,7 +93,7 @@ class SamplerSettings:
     seed: int = 0
 
     def build(self, env: EnvironmentMap):
-        """The direction sampler for ``env`` (via :func:`torch_affinity.cli.make_base_sampler`)."""
+        """The direction sampler for ``env`` (via :func:`torch_affinity.samplers.build.make_base_sampler`)."""
         if self.name == "affinity":
             return AffinitySampler(make_base_sampler(self.base, env), rule=self.rule)
         return make_base_sampler(self.name, env)
@@ -154,24 +162,20 @@ class _Table:
             raise self.error(key, f"must be one of {', '.join(map(repr, choices))}, got {value!r}")
         return value
 
-    def number(self, key: str, default: object = _REQUIRED) -> float:
-        value = self._get(key, default)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise self.error(key, f"must be a finite number, got {_describe(value)}")
-        return float(value)
+    def field(self, key: str) -> str:
+        return f"{self.path}: {self.name}.{key}"
 
-    def integer(self, key: str, default: object = _REQUIRED, minimum: int | None = None) -> int:
-        value = self._get(key, default)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.error(key, f"must be an integer, got {_describe(value)}")
-        if minimum is not None and value < minimum:
-            raise self.error(key, f"must be at least {minimum}, got {value}")
-        return value
+    def number(self, key: str, default: object = _REQUIRED) -> float:
+        return check_float(self.field(key), self._get(key, default))
+
+    def integer(self, key: str, default: object = _REQUIRED, minimum: int | None = None, maximum: int | None = None) -> int:
+        return check_int(self.field(key), self._get(key, default), minimum, maximum)
 
     def rgb(self, key: str, default: object, high: float | None = None) -> tuple[float, float, float]:
         value = self.vector(key, default)
-        if min(value) < 0 or (high is not None and max(value) > high):
-            raise self.error(key, f"must be in [0, {high:g}], got {list(value)}" if high is not None else f"must be non-negative, got {list(value)}")
+        top = FLOAT32_MAX if high is None else high
+        if min(value) < 0 or max(value) > top:
+            raise self.error(key, f"must be in [0, {high:g}], got {list(value)}" if high is not None else f"must be non-negative and at most {top:.3g} (float32), got {list(value)}")
         return value
 
     def vector(self, key: str, default: object = _REQUIRED) -> tuple[float, float, float]:
@@ -271,10 +275,17 @@ def _load_camera(path: Path, data: object) -> PinholeCamera:
 def _load_sampler(path: Path, data: object) -> SamplerSettings:
     t = _Table(path, "sampler", data, ("name", "base", "rule", "budget", "rays", "seed"))
     d = SamplerSettings()
+    name, budget = t.string("name", SAMPLERS, d.name), t.string("budget", BUDGETS, d.budget)
+    if name == "mis-power" and budget != "candidates":
+        raise t.error("budget", f"{budget!r} needs a sampler with one ray per candidate; sampler.name 'mis-power' traces two (use 'mis')")
+    if name != "affinity":
+        for key in ("base", "rule"):
+            if key in data:
+                raise t.error(key, f"does not apply to sampler.name {name!r} (only to 'affinity')")
     return SamplerSettings(
-        name=t.string("name", SAMPLERS, d.name), base=t.string("base", BASE_SAMPLERS, d.base),
-        rule=t.string("rule", RULES, d.rule), budget=t.string("budget", BUDGETS, d.budget),
-        rays=t.integer("rays", d.rays, minimum=1), seed=t.integer("seed", d.seed),
+        name=name, base=t.string("base", BASE_SAMPLERS, d.base),
+        rule=t.string("rule", RULES, d.rule), budget=budget,
+        rays=t.integer("rays", d.rays, minimum=1, maximum=MAX_RAYS), seed=t.integer("seed", d.seed, minimum=0, maximum=(1 << 63) - 1),
     )
 
 
@@ -308,6 +319,10 @@ def load_scene_file(path: str | os.PathLike) -> SceneDescription:
     camera = _load_camera(path, data["camera"])
     sampler = _load_sampler(path, data.get("sampler", {}))
     scene, albedo, mesh_files = _load_meshes(path, data.get("mesh", []))
+    if scene is not None and scene.emissive:
+        given = data.get("sampler", {})
+        if sampler.name == "affinity" and "base" not in given:
+            sampler = dataclasses.replace(sampler, base="mis")  # the env base alone misses the emitters' light
     return SceneDescription(path, env, scene, albedo, camera, sampler, env_file, mesh_files)
 
 

@@ -68,14 +68,21 @@ def warn_once(key: str, message: str) -> None:
 # Scalars
 
 
-def check_int(name: str, value: object, minimum: int | None = None, maximum: int | None = None) -> int:
-    """An integer (not a bool, not a float) in ``[minimum, maximum]``; returns it as ``int``."""
+def check_int(name: str, value: object, minimum: int | None = None, maximum: int | None = None, positive: bool = False) -> int:
+    """An integer (not a bool, not a float) in ``[minimum, maximum]``; returns it as ``int``.
+
+    ``positive``: a value below 1 is reported as "must be a positive integer" (``minimum`` is then 1).
+    """
+    if positive:
+        minimum = 1
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Integral,)):
         if isinstance(value, torch.Tensor) and value.ndim == 0 and not value.is_floating_point() and value.dtype != torch.bool:
             value = int(value)
         else:
             raise ValueError(f"{name} must be an integer, got {_describe(value)}")
     value = int(value)
+    if positive and value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value}")
     if minimum is not None and value < minimum:
         raise ValueError(f"{name} must be at least {minimum}, got {value}")
     if maximum is not None and value > maximum:
