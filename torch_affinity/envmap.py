@@ -113,8 +113,9 @@ class EnvironmentMap:
         try:
             rgb = read_rgb_exr(path)
         except ValueError as err:
-            if "Unable to open" in str(err):  # the bindings' message for a truncated or corrupt file
-                raise ValueError(f"{os.fspath(path)}: environment map is truncated or corrupt (OpenEXR cannot read it)") from None
+            if str(err).startswith("cannot read OpenEXR file"):  # the magic number is right: a truncated or corrupt file
+                detail = str(err).split(": ", 1)[-1]
+                raise ValueError(f"{os.fspath(path)}: environment map is truncated or corrupt (OpenEXR: {detail})") from None
             raise
         try:
             return cls(torch.from_numpy(rgb), rotation_to_world(up, rotate_deg))
