@@ -154,6 +154,16 @@ def test_env_only_sampler_on_emitting_scene_is_refused(make) -> None:
         gather_irradiance(lamp_scene(), torch.zeros(1, 3), up(), make(env), 16)
 
 
+def test_env_sampler_is_refused_only_where_it_misses_directions() -> None:
+    """A map dark in its lower half leaves directions undrawn (refused); a dim map positive everywhere does not."""
+    half = torch.full((8, 16, 3), 1e-3)
+    half[4:] = 0.0
+    with pytest.raises(ValueError, match="black pixels"):
+        gather_irradiance(lamp_scene(), torch.zeros(1, 3), up(), EnvironmentSampler(EnvironmentMap(half)), 16)
+    dim = EnvironmentMap.constant(1e-3)
+    assert_gather_ok(gather_irradiance(lamp_scene(), torch.zeros(1, 3), up(), EnvironmentSampler(dim), 16))
+
+
 def test_emitter_under_black_map_with_the_mixture() -> None:
     """The mixture and cosine sampling agree on the lamp's irradiance (z-score of the difference < 4)."""
     env = EnvironmentMap.constant(0.0)

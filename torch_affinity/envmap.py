@@ -130,12 +130,22 @@ class EnvironmentMap:
         Raises:
             ValueError: ``L`` is not one or three finite non-negative numbers, or a bad size.
         """
-        from .validation import check_float, check_int, check_rgb
+        import numbers
+
+        from .validation import check_int
+
+        def number(name: str, x: object) -> float:  # NaN, Inf and negative values are named by check_radiance
+            x = x.item() if hasattr(x, "item") else x
+            if isinstance(x, bool) or not isinstance(x, numbers.Real):
+                raise ValueError(f"{name} must be a number, got {x!r}")
+            return float(x)
 
         if np.ndim(L) == 0 and not isinstance(L, (str, bytes)):
-            rgb = (check_float("constant radiance", L.item() if hasattr(L, "item") else L, 0.0),) * 3
+            rgb = (number("constant radiance", L),) * 3
+        elif isinstance(L, (str, bytes)) or not hasattr(L, "__len__") or len(L) != 3:
+            raise ValueError(f"constant radiance must be a number or 3 numbers [r, g, b], got {L!r}")
         else:
-            rgb = check_rgb("constant radiance", [x.item() if hasattr(x, "item") else x for x in L] if hasattr(L, "__iter__") and not isinstance(L, (str, bytes)) else L)
+            rgb = tuple(number(f"constant radiance[{k}]", x) for k, x in enumerate(L))
         height = check_int("height", height, 1, 1 << 15)
         width = 2 * height if width is None else check_int("width", width, 1, 1 << 16)
         return cls(torch.tensor(rgb, dtype=torch.float32).expand(height, width, 3).clone())

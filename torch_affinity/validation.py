@@ -291,11 +291,12 @@ def check_mesh_radiance(radiance: object, n_meshes: int) -> np.ndarray:
 
 
 def covers_hemisphere(sampler: object) -> bool:
-    """Whether ``sampler`` draws every direction of the upper hemisphere with positive density.
+    """Whether ``sampler`` draws every direction of the sphere with positive density.
 
-    An environment sampler only draws directions of the map's non-black pixels, so alone it misses
-    the light of emitting meshes in front of dark parts of the map. A sampler of an unknown class
-    is trusted to cover the hemisphere.
+    An environment sampler only draws directions of the map's non-black pixels, so on a map with
+    black pixels it alone misses the light of emitting meshes in front of them (a biased
+    estimate; exactly 0 under a black map). A sampler of an unknown class is trusted to cover
+    the sphere.
     """
     from .samplers import AffinitySampler, CosineSampler, EnvironmentSampler, MixtureSampler, PowerMISSampler
 
@@ -304,7 +305,7 @@ def covers_hemisphere(sampler: object) -> bool:
     if isinstance(sampler, CosineSampler):
         return True
     if isinstance(sampler, EnvironmentSampler):
-        return False
+        return bool((sampler.pixel_pdf > 0).all())
     if isinstance(sampler, MixtureSampler):
         return (sampler.fraction > 0 and covers_hemisphere(sampler.a)) or (sampler.fraction < 1 and covers_hemisphere(sampler.b))
     if isinstance(sampler, PowerMISSampler):
@@ -329,10 +330,10 @@ def check_scene_and_sampler(scene: object, sampler: object) -> None:
     for attribute in ("sample", "dims", "rays_per_candidate"):
         if not hasattr(sampler, attribute):
             raise ValueError(f"sampler must be a direction sampler (with sample, dims, rays_per_candidate), got {type(sampler).__name__}")
-    if scene is not None and scene.emissive and not covers_hemisphere(sampler):
+    if scene is not None and scene.emissive and not covers_hemisphere(sampler):  # biased: refuse
         raise ValueError(
-            "the scene has emitting meshes but the sampler draws only from the environment map, which misses their light "
-            "wherever the map is dark (a biased estimate): use the one-sample mixture (sampler 'mis', or base 'mis' for affinity), "
+            "the scene has emitting meshes but the sampler draws only from the environment map, which has black pixels: "
+            "it never draws the emitters in front of them (a biased estimate): use the one-sample mixture (sampler 'mis', or base 'mis' for affinity), "
             "'cosine' or 'mis-power'"
         )
 
