@@ -15,7 +15,6 @@ import trimesh
 
 from torch_affinity import kernels
 from torch_affinity.cli import commit_outputs, main
-from torch_affinity.exr import write_exr
 
 REPO = Path(__file__).resolve().parents[1]
 

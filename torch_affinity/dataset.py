@@ -50,7 +50,6 @@ import functools
 import glob
 import hashlib
 import json
-import math
 import os
 import re
 import tempfile
@@ -60,7 +59,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from .camera import PinholeCamera
 from .scenefile import SceneDescription, load_scene_file
-from .validation import MAX_IMAGE_SIDE, check_int
+from .validation import MAX_IMAGE_SIDE, check_int, check_vector
 
 MANIFEST_NAME = "manifest.json"
 MANIFEST_VERSION = 1
@@ -297,11 +296,7 @@ def build_items(jobs: Sequence[Job], noisy_rays: Sequence[int], target_rays: int
 
 
 def _vector(where: str, key: str, value: object) -> tuple[float, float, float]:
-    ok = isinstance(value, (list, tuple)) and len(value) == 3 and all(
-        not isinstance(x, bool) and isinstance(x, (int, float)) and math.isfinite(x) for x in value)
-    if not ok:
-        raise ValueError(f"{where}.{key} must be 3 finite numbers [x, y, z], got {value!r}")
-    return tuple(float(x) for x in value)
+    return check_vector(f"{where}.{key}", value)
 
 
 def _parse_view(where: str, data: object) -> View:

@@ -43,7 +43,6 @@ Every field is checked; an error names the file and the field (``ValueError``, o
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -56,7 +55,7 @@ from .render import DEFAULT_ALBEDO
 from .samplers import AffinitySampler
 from .samplers.build import BASE_SAMPLERS, SAMPLERS, make_base_sampler
 from .scene import Scene
-from .validation import FLOAT32_MAX, MAX_RAYS, check_float, check_int
+from .validation import FLOAT32_MAX, MAX_RAYS, check_float, check_int, check_vector
 
 try:
     import tomllib
@@ -179,13 +178,7 @@ class _Table:
         return value
 
     def vector(self, key: str, default: object = _REQUIRED) -> tuple[float, float, float]:
-        value = self._get(key, default)
-        ok = isinstance(value, (list, tuple)) and len(value) == 3 and all(
-            not isinstance(x, bool) and isinstance(x, (int, float)) and math.isfinite(x) for x in value
-        )
-        if not ok:
-            raise self.error(key, f"must be 3 finite numbers [x, y, z], got {_describe(value)}")
-        return tuple(float(x) for x in value)
+        return check_vector(self.field(key), self._get(key, default))
 
     def file(self, key: str) -> Path:
         value = self._get(key, _REQUIRED)

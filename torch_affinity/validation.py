@@ -142,6 +142,16 @@ def check_rgb(name: str, value: object, high: float | None = None) -> tuple[floa
     return out  # type: ignore[return-value]
 
 
+def check_vector(name: str, value: object) -> tuple[float, float, float]:
+    """Three finite numbers ``[x, y, z]`` (not bools) as a tuple of floats."""
+    ok = isinstance(value, (list, tuple)) and len(value) == 3 and all(
+        not isinstance(x, bool) and isinstance(x, numbers.Real) and math.isfinite(x) for x in value
+    )
+    if not ok:
+        raise ValueError(f"{name} must be 3 finite numbers [x, y, z], got {_describe(value)}")
+    return tuple(float(x) for x in value)  # type: ignore[return-value]
+
+
 # --------------------------------------------------------------------------------------------
 # Budgets
 
@@ -349,6 +359,6 @@ def _describe(value: object) -> str:
 __all__ = [
     "MAX_COORDINATE", "MAX_EXPOSURE", "MAX_RAYS", "MAX_ROUND", "MEMORY_LIMIT", "check_choice", "check_exposure", "check_float",
     "check_int", "check_max_candidates", "check_mesh_arrays", "check_mesh_radiance", "check_points", "check_rays",
-    "check_ray_epsilon", "check_rgb", "check_scene_and_sampler", "check_seed", "check_tensor", "check_threads",
+    "check_ray_epsilon", "check_rgb", "check_scene_and_sampler", "check_seed", "check_tensor", "check_threads", "check_vector",
     "covers_hemisphere", "warn_once",
 ]
