@@ -11,8 +11,8 @@ one run, and read the load average printed with them):
     the Scene's thread pool;
 (b) ``gather_irradiance`` with the environment sampler on the native engine (2 threads), and its
     traced-ray rate over (a, pool);
-(c) per candidate, on one thread: the fused draw pass (numbers, base sample, support test, and
-    for the affinity sampler acceptance and roulette; appending kept rays), the update pass
+(c) per candidate, on one thread: the numbers alone; the fused draw pass (numbers, base sample,
+    support test, and for the affinity sampler acceptance and roulette; appending kept rays), the update pass
     (moments; the rule's maps and statistics), the trace, each in ns and as a fraction of a
     traced ray of (a, one thread). "accept + roulette" and "rule update" are the affinity
     sampler's passes minus the base sampler's per candidate;
@@ -30,11 +30,14 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import torch
+from numba import njit
 
 import torch_affinity as ta
 from torch_affinity.gather import check_points
 from torch_affinity.native import engine as native
+from torch_affinity.native import kernels
 from torch_affinity.scene import offset_origins
 from torch_affinity.scenes import sphere_shadow
 
@@ -60,6 +63,31 @@ def parts(scene, pos, nrm, sampler, rays: int, threads: int) -> dict:
         scene, n, offset_origins(p, n), sampler, goal, 64 * goal, traced_budget=False, seed=0, sequence="halton", threads=threads, timings=timings
     )
     return timings
+
+
+@njit(nogil=True, error_model="numpy")
+def _numbers(points: int, rays: int, table: np.ndarray, k0: int, k1: int, kr: int) -> float:
+    """The numbers of ``points x rays`` candidates as the draw pass makes them: two Halton
+    dimensions (table) shifted per point, and the roulette's hashed uniform."""
+    acc = 0.0
+    for p in range(points):
+        h0, h1, hr = kernels.hash32(p ^ k0), kernels.hash32(p ^ k1), kernels.hash32(p ^ kr)
+        s0, s1 = kernels.hash_unit(h0, 0), kernels.hash_unit(h1, 0)
+        for c in range(rays):
+            acc += kernels.frac_sum(kernels.halton(c, 0, table), s0) + kernels.frac_sum(kernels.halton(c, 1, table), s1) + kernels.hash_unit(hr, c)
+    return acc
+
+
+def numbers_ns(points: int, rays: int, repeat: int) -> float:
+    """ns per candidate of :func:`_numbers` (best of ``repeat``)."""
+    table = np.ascontiguousarray(ta.HaltonSequence(2)._points(rays).numpy())
+    _numbers(1, 1, table, 1, 2, 3)
+    best = float("inf")
+    for _ in range(repeat):
+        t = time.perf_counter()
+        _numbers(points, rays, table, 1, 2, 3)
+        best = min(best, time.perf_counter() - t)
+    return best / (points * rays) * 1e9
 
 
 def start_up(points_per_side: int, rays: int) -> dict:
@@ -152,6 +180,7 @@ def measure(points_per_side: int, rays: int, affinity_rays: int, repeat: int) ->
         "affinity_seconds": {"threads_1": best["affinity_1"], "threads_2": best["affinity_2"], "torch_engine": best["affinity_torch"]},
         "thread_scaling": best["affinity_1"] / best["affinity_2"],
         "native_over_torch": best["affinity_torch"] / best["affinity_2"],
+        "numbers_ns": numbers_ns(P, affinity_rays, repeat),
         "start_up": start_up(points_per_side, affinity_rays),
     }
 
@@ -168,7 +197,8 @@ def print_report(r: dict) -> None:
         (f"(b) native environment gather ({r['env_gather_seconds']:.3f} s)", r["env_gather_rays_per_s"]),
     ):
         print(f"{name:44s} {rate / 1e6:9.2f} {rate / r['embree_pool_rays_per_s']:8.1%}")
-    print(f"\n(c) ns per candidate, one thread (a traced ray: {r['ray_ns_one_thread']:.1f} ns)")
+    print(f"\n(c) ns per candidate, one thread (a traced ray: {r['ray_ns_one_thread']:.1f} ns); "
+          f"of the draw, the numbers (2 Halton dimensions and the roulette's hash): {r['numbers_ns']:.1f} ns")
     print(f"{'sampler':12s} {'draw':>7s} {'update':>7s} {'accept+roulette':>16s} {'rule update':>12s} {'candidate':>10s} {'/ ray':>6s} {'trace':>7s}")
     for label, v in r["parts"].items():
         ar = f"{v['accept_roulette_ns']:16.1f}" if "accept_roulette_ns" in v else f"{'':16s}"

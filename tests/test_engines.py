@@ -179,7 +179,7 @@ def test_engine_choice() -> None:
     assert torch.equal(r.candidates, torch.full((2,), 8))
     with pytest.raises(ValueError, match="native engine cannot run PowerMISSampler"):
         ta.gather_irradiance(None, pos, nrm, power, 8, engine="native")
-    with pytest.raises(ValueError, match="unknown engine"):
+    with pytest.raises(ValueError, match="engine must be one of .native., .torch., got .gpu."):
         ta.gather_irradiance(None, pos, nrm, ta.CosineSampler(env), 8, engine="gpu")
     custom = ta.AffinitySampler(ta.EnvironmentSampler(env), rule="paper", rating=lambda L, Le: torch.ones(L.shape[0], dtype=torch.float64))
     assert not native.supports(custom)

@@ -88,7 +88,9 @@ class EnvironmentMap:
     """
 
     def __init__(self, radiance: torch.Tensor | np.ndarray, to_world: torch.Tensor | None = None) -> None:
-        radiance = torch.as_tensor(radiance)
+        from .validation import check_tensor
+
+        radiance = check_tensor("environment map", radiance)
         if not radiance.is_floating_point():
             raise ValueError(f"environment map must hold floats, got {radiance.dtype}")
         check_radiance(radiance)
@@ -111,7 +113,15 @@ class EnvironmentMap:
         """
         from .io.exr import read_rgb_exr
 
-        rgb = read_rgb_exr(path)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"environment map not found: {os.fspath(path)}")
+        try:
+            rgb = read_rgb_exr(path)
+        except ValueError as err:
+            if str(err).startswith("cannot read OpenEXR file"):  # the magic number is right: a truncated or corrupt file
+                detail = str(err).split(": ", 1)[-1]
+                raise ValueError(f"{os.fspath(path)}: environment map is truncated or corrupt (OpenEXR: {detail})") from None
+            raise
         try:
             return cls(torch.from_numpy(rgb), rotation_to_world(up, rotate_deg))
         except ValueError as err:
@@ -119,9 +129,31 @@ class EnvironmentMap:
 
     @classmethod
     def constant(cls, L: float | tuple[float, float, float], height: int = 8, width: int | None = None) -> EnvironmentMap:
-        """A map of constant radiance ``L`` (a scalar or an RGB triple)."""
-        rgb = torch.tensor(L if isinstance(L, tuple) else (L, L, L), dtype=torch.float32)
-        return cls(rgb.expand(height, width or 2 * height, 3).clone())
+        """A map of constant radiance ``L`` (a scalar or an RGB triple: tuple, list or array) of
+        ``height`` x ``width`` (default ``2 * height``) pixels.
+
+        Raises:
+            ValueError: ``L`` is not one or three finite non-negative numbers, or a bad size.
+        """
+        import numbers
+
+        from .validation import check_int
+
+        def number(name: str, x: object) -> float:  # NaN, Inf and negative values are named by check_radiance
+            x = x.item() if hasattr(x, "item") else x
+            if isinstance(x, bool) or not isinstance(x, numbers.Real):
+                raise ValueError(f"{name} must be a number, got {x!r}")
+            return float(x)
+
+        if np.ndim(L) == 0 and not isinstance(L, (str, bytes)):
+            rgb = (number("constant radiance", L),) * 3
+        elif isinstance(L, (str, bytes)) or not hasattr(L, "__len__") or len(L) != 3:
+            raise ValueError(f"constant radiance must be a number or 3 numbers [r, g, b], got {L!r}")
+        else:
+            rgb = tuple(number(f"constant radiance[{k}]", x) for k, x in enumerate(L))
+        height = check_int("height", height, 1, 1 << 15)
+        width = 2 * height if width is None else check_int("width", width, 1, 1 << 16)
+        return cls(torch.tensor(rgb, dtype=torch.float32).expand(height, width, 3).clone())
 
     @property
     def is_black(self) -> bool:

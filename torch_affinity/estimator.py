@@ -10,6 +10,18 @@ import torch
 
 from .scene import Scene
 
+PROGRESS_CANDIDATES = 1 << 22
+"""Gathers of more candidates than this (about 2 s or more) show a progress bar on stderr."""
+
+
+def progress_bar(total: int, unit: str, enabled: bool):
+    """A tqdm bar on stderr, shown only after 2 s (``enabled`` False: never)."""
+    import sys
+
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit=unit, file=sys.stderr, delay=2.0, leave=False, disable=not enabled, desc="gather")
+
 
 @dataclass
 class GatherResult:
@@ -159,3 +171,10 @@ def shade(
         occluded = np.flatnonzero(scene.occluded(origins, directions).numpy())
         weight[idx[occluded]] = 0.0
     return Le, weight
+
+
+def check_no_nan(result: GatherResult) -> GatherResult:
+    """Raise ``RuntimeError`` if an estimate or a variance is NaN (a bug, never a user error)."""
+    if bool(torch.isnan(result.irradiance).any()) or bool(torch.isnan(result.variance).any()):
+        raise RuntimeError("internal error: the gather produced a NaN estimate; please report it")
+    return result

@@ -16,12 +16,24 @@ import time
 
 import torch
 
-from .estimator import GatherResult, Moments
+from .estimator import PROGRESS_CANDIDATES, GatherResult, Moments, check_no_nan, progress_bar
 from .native import engine as native
 from .samplers import AffinitySampler
 from .samplers.base import DirectionSampler
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
 from .torch_engine import gather_rounds, gather_tiles
+from .validation import (
+    MAX_RAYS,
+    check_choice,
+    check_int,
+    check_max_candidates,
+    check_points,
+    check_ray_epsilon,
+    check_rays,
+    check_scene_and_sampler,
+    check_seed,
+    check_threads,
+)
 
 PILOT_SEED = 0x5BD1E995
 """Mixed into the seed of the pilot pass of the ``"predicted"`` budget."""
@@ -30,36 +42,32 @@ ENGINES = ("native", "torch")
 BUDGETS = ("candidates", "traced", "predicted")
 
 
-def check_points(positions: torch.Tensor, normals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Validate shading points; return float64 positions and unit normals.
+def check_gather_arguments(
+    scene: Scene | None, positions: torch.Tensor, normals: torch.Tensor, sampler: DirectionSampler, rays: int | torch.Tensor,
+    budget: str, max_candidates: int | None, seed: int, sequence: str, ray_epsilon: float, engine: str | None,
+    threads: int | None, group_size: int, tile_rays: int,
+) -> tuple[torch.Tensor, torch.Tensor, int | torch.Tensor, int | None, int | None]:
+    """Validate every argument of :func:`gather_irradiance` (:mod:`torch_affinity.validation`).
 
-    Args:
-        positions: (P, 3) points; normals: (P, 3) normals (normalised here).
-
-    Raises:
-        ValueError: wrong shapes, non-finite values or a (near) zero-length normal, naming the
-            first bad point.
+    Returns:
+        ``(positions, normals, rays, max_candidates, threads)``: (P, 3) float64 points and unit
+        normals, the budget (an int or a (P,) int64 tensor), and the checked options.
     """
-    positions, normals = torch.as_tensor(positions), torch.as_tensor(normals)
-    for name, t in (("positions", positions), ("normals", normals)):
-        if t.ndim != 2 or t.shape[1] != 3:
-            raise ValueError(f"{name} must have shape (P, 3), got {tuple(t.shape)}")
-        if not t.is_floating_point():
-            raise ValueError(f"{name} must be floating point, got {t.dtype}")
-    if positions.shape[0] != normals.shape[0]:
-        raise ValueError(f"positions and normals differ in length: {positions.shape[0]} vs {normals.shape[0]}")
-    positions, normals = positions.to(torch.float64), normals.to(torch.float64)
-    for name, t in (("positions", positions), ("normals", normals)):
-        bad = ~torch.isfinite(t).all(1)
-        if bool(bad.any()):
-            i = int(torch.nonzero(bad)[0])
-            raise ValueError(f"{name}[{i}] is not finite: {t[i].tolist()}")
-    length = normals.norm(dim=1)
-    bad = length < 1e-12
-    if bool(bad.any()):
-        i = int(torch.nonzero(bad)[0])
-        raise ValueError(f"normals[{i}] has zero length: {normals[i].tolist()}")
-    return positions, normals / length[:, None]
+    check_scene_and_sampler(scene, sampler)
+    positions, normals = check_points(positions, normals)
+    rays = check_rays(rays, positions.shape[0])
+    check_choice("budget", budget, BUDGETS)
+    check_choice("sequence", sequence, ("halton", "random"))
+    if engine is not None:
+        check_choice("engine", engine, ENGINES)
+    max_candidates = check_max_candidates(max_candidates)
+    if max_candidates is not None and budget == "candidates":
+        raise ValueError("max_candidates applies to the 'traced' and 'predicted' budgets only")
+    check_seed(seed)
+    check_ray_epsilon(ray_epsilon)
+    check_int("group_size", group_size, 1)
+    check_int("tile_rays", tile_rays, 1)
+    return positions, normals, rays, max_candidates, check_threads(threads)
 
 
 def gather_irradiance(
@@ -78,6 +86,7 @@ def gather_irradiance(
     threads: int | None = None,
     group_size: int = native.DEFAULT_GROUP,
     tile_rays: int = 1 << 20,
+    progress: bool = True,
 ) -> GatherResult:
     """Estimate irradiance at P points from candidates drawn by ``sampler``.
 
@@ -114,38 +123,46 @@ def gather_irradiance(
         seed: seed of every random number used.
         sequence: ``"halton"`` (indexed by each point's own candidate counter, shifted per point)
             or ``"random"`` (hashed); results are pure functions of (seed, point, counter).
-        ray_epsilon: relative ray-origin offset (see :func:`~torch_affinity.scene.offset_origins`).
+        ray_epsilon: absolute floor of the ray-origin offset (see :func:`~torch_affinity.scene.offset_origins`).
         engine: ``"native"`` (the default) or ``"torch"`` (the tensorized reference). Samplers
             the native loop cannot run (multi-ray estimators, user-defined samplers or ratings)
             run on the torch engine by default; asking for ``"native"`` with them is an error.
         threads: native worker threads (default: the CPU count); results do not depend on it.
         group_size: points per native group; results do not depend on it.
-        tile_rays: rays per tile of the torch engine.
+        tile_rays: rays per tile of the torch engine (over points, and over the candidates of a
+            point whose budget alone exceeds it).
+        progress: show a progress bar on stderr when the gather runs longer than about 2 s.
 
     Returns:
         A :class:`GatherResult`; ``seconds`` is the wall time of the whole call (compilation and
         pilot passes included).
 
     Raises:
-        ValueError: bad points (see :func:`check_points`), budget, engine or sampler.
+        ValueError: bad points (see :func:`~torch_affinity.validation.check_points`), a budget that
+            is not an integer in [1, MAX_RAYS], a bad seed, sequence, engine, scene or sampler, or
+            an environment-only sampler on a scene with emitting meshes (biased: use ``mis``).
     """
     start_time = time.perf_counter()
-    positions, normals = check_points(positions, normals)
-    if budget not in BUDGETS:
-        raise ValueError(f"unknown budget {budget!r}: expected one of {', '.join(BUDGETS)}")
-    if engine not in (None, *ENGINES):
-        raise ValueError(f"unknown engine {engine!r}: expected 'native' or 'torch'")
+    positions, normals, rays, max_candidates, threads = check_gather_arguments(
+        scene, positions, normals, sampler, rays, budget, max_candidates, seed, sequence, ray_epsilon, engine, threads, group_size, tile_rays
+    )
     P = positions.shape[0]
     goal = torch.as_tensor(rays, dtype=torch.int64).expand(P).clone() if P else torch.zeros(0, dtype=torch.int64)
-    if P and int(goal.min()) < 1:
-        raise ValueError(f"rays must be at least 1 per point, got {int(goal.min())}")
-    cap = torch.full((P,), int(max_candidates), dtype=torch.int64) if max_candidates else 64 * goal
-    options = dict(seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, engine=engine, threads=threads, group_size=group_size, tile_rays=tile_rays)
+    cap = torch.full((P,), max_candidates, dtype=torch.int64) if max_candidates else 64 * goal
+    base = sampler.base if isinstance(sampler, AffinitySampler) else sampler
+    if budget != "candidates" and getattr(base, "total", None) == 0.0:  # nothing to draw: E = 0 exactly
+        zeros = torch.zeros(P, 3, dtype=torch.float64)
+        empty = torch.zeros(P, dtype=torch.int64)
+        return GatherResult(zeros, zeros.clone(), empty, empty.clone(), time.perf_counter() - start_time)
+    options = dict(
+        seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, engine=engine, threads=threads, group_size=group_size, tile_rays=tile_rays, progress=progress
+    )
     if budget == "predicted":
         pilot = gather_irradiance(scene, positions, normals, sampler, goal, **{**options, "seed": seed ^ PILOT_SEED})
         rate = (pilot.traced + 1).to(torch.float64) / (pilot.candidates + 2).to(torch.float64)  # Laplace-smoothed
         main = torch.ceil(goal.to(torch.float64) / rate).to(torch.int64)
-        main = torch.minimum(torch.maximum(main, goal), torch.full_like(goal, max_candidates or 64 * int(goal.max()))) if P else goal
+        most = min(max_candidates or 64 * int(goal.max()), MAX_RAYS) if P else 1
+        main = torch.minimum(torch.maximum(main, goal), torch.full_like(goal, most)) if P else goal
         result = gather_irradiance(scene, positions, normals, sampler, main, **options)
         result.seconds = time.perf_counter() - start_time
         return result
@@ -155,16 +172,24 @@ def gather_irradiance(
         raise ValueError(f"the native engine cannot run {type(sampler).__name__} (multi-ray, user-defined sampler or rating): use engine='torch'")
     if engine != "torch" and runs_natively:
         origins = offset_origins(positions, normals, ray_epsilon)
-        sums = native.run(
-            scene, normals, origins, sampler, goal, cap, traced_budget=traced_budget, seed=seed, sequence=sequence, threads=threads, group_size=group_size
-        )
+        total = int(goal.sum())
+        with progress_bar(P, "point", progress and total > PROGRESS_CANDIDATES) as bar:
+            sums = native.run(
+                scene, normals, origins, sampler, goal, cap, traced_budget=traced_budget, seed=seed, sequence=sequence, threads=threads,
+                group_size=group_size, progress=bar.update,
+            )
         mean, var = Moments.from_sums(sums.count, sums.shift, sums.sum1, sums.sum2).mean_and_variance()
-        return GatherResult(mean, var, torch.from_numpy(sums.traced), torch.from_numpy(sums.count), time.perf_counter() - start_time)
-    if isinstance(sampler, AffinitySampler) or traced_budget or isinstance(rays, torch.Tensor):
+        result = GatherResult(mean, var, torch.from_numpy(sums.traced), torch.from_numpy(sums.count), 0.0)
+    elif isinstance(sampler, AffinitySampler) or traced_budget or isinstance(rays, torch.Tensor):
+        if sampler.rays_per_candidate != 1:
+            raise ValueError(f"budget {budget!r} (and per-point budgets) need a sampler with one ray per candidate, not mis-power")
         result = gather_rounds(
-            scene, positions, normals, sampler, goal, budget=budget, max_candidates=max_candidates, seed=seed, sequence=sequence, ray_epsilon=ray_epsilon
+            scene, positions, normals, sampler, goal, budget=budget, max_candidates=max_candidates, seed=seed, sequence=sequence,
+            ray_epsilon=ray_epsilon, progress=progress,
         )
     else:
-        result = gather_tiles(scene, positions, normals, sampler, int(rays), seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, tile_rays=tile_rays)
+        result = gather_tiles(
+            scene, positions, normals, sampler, int(rays), seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, tile_rays=tile_rays, progress=progress
+        )
     result.seconds = time.perf_counter() - start_time
-    return result
+    return check_no_nan(result)

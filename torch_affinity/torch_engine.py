@@ -19,10 +19,11 @@ import time
 import torch
 
 from .envmap import luminance
-from .estimator import GatherResult, Moments, shade, traced_directions, traced_origins, traced_rays
+from .estimator import PROGRESS_CANDIDATES, GatherResult, Moments, progress_bar, shade, traced_directions, traced_origins, traced_rays
 from .samplers.base import DirectionSampler, Feedback
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
 from .sequences import make_sequence
+from .validation import MAX_ROUND, MEMORY_LIMIT
 
 
 def gather_tiles(
@@ -36,11 +37,12 @@ def gather_tiles(
     sequence: str = "halton",
     ray_epsilon: float = DEFAULT_RAY_EPSILON,
     tile_rays: int = 1 << 20,
+    progress: bool = True,
 ) -> GatherResult:
-    """All ``rays`` candidates of every point at once, in tiles of about ``tile_rays`` rays: the
-    loop of base samplers under a fixed candidate budget (any ``rays_per_candidate``).
-
-    Args and result as in :func:`~torch_affinity.gather_irradiance`.
+    """All ``rays`` candidates of every point at once, in tiles of about ``tile_rays`` rays (over
+    points, and over the candidates of a point whose budget alone exceeds it, so memory stays
+    bounded whatever the budget): the loop of base samplers under a fixed candidate budget (any
+    ``rays_per_candidate``). Args and result as in :func:`~torch_affinity.gather_irradiance`.
     """
     start_time = time.perf_counter()
     P, M, S = positions.shape[0], int(rays), sampler.rays_per_candidate
@@ -49,16 +51,21 @@ def gather_tiles(
     moments = Moments(P)
     traced = torch.zeros(P, dtype=torch.int64)
     tile = max(1, tile_rays // (M * S))
-    for p0 in range(0, P, tile):
-        rows = torch.arange(p0, min(P, p0 + tile))
-        R = len(rows)
-        u = seq.sample(rows, torch.zeros_like(rows), M).reshape(-1, sampler.dims)  # (R*M, dims)
-        rec = sampler.sample(u, normals[rows, None].expand(R, M, 3).reshape(-1, 3))  # R*M*S rays
-        idx, counts = traced_rays(rec.weight, R)
-        o, d = traced_origins(origins[rows], counts), traced_directions(rec.wi, idx)
-        Le, weight = shade(scene, idx, o, d, rec.Le, rec.weight)
-        moments.add(rows, Le.view(R, M, S, 3), weight.view(R, M, S))
-        traced[rows] = counts
+    chunk = max(1, min(M, tile_rays // S))  # candidates per point per step (all of them unless one point exceeds the tile)
+    with progress_bar(P * M, "candidate", progress and P * M > PROGRESS_CANDIDATES) as bar:
+        for p0 in range(0, P, tile):
+            rows = torch.arange(p0, min(P, p0 + tile))
+            R = len(rows)
+            for c0 in range(0, M, chunk):
+                m = min(chunk, M - c0)
+                u = seq.sample(rows, torch.full_like(rows, c0), m).reshape(-1, sampler.dims)  # (R*m, dims)
+                rec = sampler.sample(u, normals[rows, None].expand(R, m, 3).reshape(-1, 3))  # R*m*S rays
+                idx, counts = traced_rays(rec.weight, R)
+                o, d = traced_origins(origins[rows], counts), traced_directions(rec.wi, idx)
+                Le, weight = shade(scene, idx, o, d, rec.Le, rec.weight)
+                moments.add(rows, Le.view(R, m, S, 3), weight.view(R, m, S))
+                traced[rows] += counts
+                bar.update(R * m)
     mean, var = moments.mean_and_variance()
     return GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time)
 
@@ -76,6 +83,7 @@ def gather_rounds(
     sequence: str = "halton",
     ray_epsilon: float = DEFAULT_RAY_EPSILON,
     tile_points: int | None = None,
+    progress: bool = True,
 ) -> GatherResult:
     """The round loop: gather with an :class:`~torch_affinity.samplers.AffinitySampler` (or a
     base sampler, a = 1) in rounds of the sampler's ``round_size`` candidates per point.
@@ -90,80 +98,91 @@ def gather_rounds(
             bias); see :func:`~torch_affinity.gather_irradiance`.
         max_candidates: cap on candidates per point for ``"traced"`` (default ``64 * rays``).
         seed, sequence, ray_epsilon: as in :func:`~torch_affinity.gather_irradiance`.
-        tile_points: points whose maps are held at once (default: about 2^16 candidates a round).
+        tile_points: points whose maps are held at once (default: about 2^16 candidates a round,
+            and at most :data:`~torch_affinity.validation.MEMORY_LIMIT` bytes of maps).
+        progress: show a progress bar on stderr when the gather runs longer than about 2 s.
 
     Returns:
-        A :class:`~torch_affinity.gather.GatherResult`.
+        A :class:`~torch_affinity.estimator.GatherResult`.
 
     Raises:
-        ValueError: bad points, budget or sampler.
+        ValueError: maps larger than the memory limit (the arguments are checked by
+            :func:`~torch_affinity.gather_irradiance`).
     """
     P = positions.shape[0]
-    if budget not in ("candidates", "traced"):
-        raise ValueError(f"unknown budget {budget!r}: expected 'candidates' or 'traced'")
     target = torch.as_tensor(rays, dtype=torch.int64).expand(P).clone() if P else torch.zeros(0, dtype=torch.int64)
-    if P and int(target.min()) < 1:
-        raise ValueError(f"rays must be at least 1 per point, got {int(target.min())}")
-    if getattr(sampler, "rays_per_candidate", 1) != 1:
-        raise ValueError("adaptive gathering needs one ray per candidate")
     rule = getattr(sampler, "rule", None)
-    K = (getattr(sampler, "round_size", None) or int(target.max())) if P else 1
-    tile_points = tile_points or max(1, (1 << 16) // K)
     cap = torch.full((P,), max_candidates or 0, dtype=torch.int64) if max_candidates else 64 * target
+    most = (int(target.max()) if budget == "candidates" else int(cap.max())) if P else 1  # candidates any point may draw
+    # The round: never more than any point can draw (a larger one only draws uncounted candidates),
+    # and at most MAX_ROUND (rounds of a base sampler, a = 1, may be cut freely: same result).
+    K = max(1, min(getattr(sampler, "round_size", None) or most, most, MAX_ROUND))
+    map_bytes = sampler.map_bytes_per_point() if hasattr(sampler, "map_bytes_per_point") else 0
+    if map_bytes > MEMORY_LIMIT:
+        raise ValueError(
+            f"one point's affinity map needs about {map_bytes / 2**30:.1f} GiB, more than the limit of {MEMORY_LIMIT / 2**30:.0f} GiB: lower the resolution"
+        )
+    default_tile = max(1, (1 << 16) // K)
+    if map_bytes:
+        default_tile = max(1, min(default_tile, MEMORY_LIMIT // map_bytes))
+    tile_points = tile_points or default_tile
     start_time = time.perf_counter()
     directions = make_sequence(sequence, sampler.dims, seed)
     origins = offset_origins(positions, normals, ray_epsilon)
     moments = Moments(P)
     traced = torch.zeros(P, dtype=torch.int64)
     j = torch.arange(K)
-    for p0 in range(0, P, tile_points):
-        rows = torch.arange(p0, min(P, p0 + tile_points))
-        R = len(rows)
-        if rule is not None:
-            rule.start(R)
-        done = torch.zeros(R, dtype=torch.int64)
-        n_traced = torch.zeros(R, dtype=torch.int64)
-        goal, limit = target[rows], cap[rows]
-        active = torch.arange(R)
-        while active.numel():
-            A, ra = active.numel(), rows[active]
-            u = directions.sample(ra, done[active], K).reshape(-1, sampler.dims)  # (A*K, dims)
-            rec = sampler.sample(u, normals[ra, None].expand(A, K, 3).reshape(-1, 3))
-            slots = active.repeat_interleave(K)  # (A*K,) map of each candidate
+    total = int(target.sum())  # candidates, or traced rays to reach
+    with progress_bar(total, "candidate" if budget == "candidates" else "ray", progress and total > PROGRESS_CANDIDATES) as bar:
+        for p0 in range(0, P, tile_points):
+            rows = torch.arange(p0, min(P, p0 + tile_points))
+            R = len(rows)
             if rule is not None:
-                pixels, a = sampler.acceptance(slots, rec)
-                keep = (rec.weight > 0) & sampler.roulette(ra, done[active], K, a, seed)
-            else:
-                a = torch.ones_like(rec.weight)
-                keep = rec.weight > 0
-            keep = keep.reshape(A, K)
-            if budget == "candidates":
-                counted = j[None] < (goal[active] - done[active])[:, None]
-            else:  # stop at the goal-th traced ray, and at the cap
-                before = torch.cumsum(keep, 1) - keep.to(torch.int64)  # kept ones earlier in the round
-                counted = (before < (goal[active] - n_traced[active])[:, None]) & (j[None] < (limit[active] - done[active])[:, None])
-            keep &= counted
-            weight = torch.where(keep.reshape(-1), rec.weight / a, 0.0)  # (A*K,) roulette-weighted
-            idx, counts = traced_rays(weight, A)
-            Le_predicted = rec.Le[idx]
-            L, w = shade(scene, idx, traced_origins(origins[ra], counts), traced_directions(rec.wi, idx), rec.Le, weight)
-            if rule is not None and idx.numel():
-                returned = L[idx] * (w[idx] > 0)[:, None]  # radiance the traced rays brought back
-                base_weight = rec.weight[idx]
-                rule.observe(Feedback(
-                    slots[idx], pixels[:, idx], a[idx], returned, Le_predicted,
-                    luminance(returned.to(torch.float64)) * base_weight, luminance(Le_predicted.to(torch.float64)) * base_weight,
-                ))
-            if rule is not None:
-                rule.count(active, counted.sum(1))
-            moments.add(ra, L.view(A, K, 3), w.view(A, K), counted)
-            done[active] += counted.sum(1)
-            n_traced[active] += counts
-            if budget == "candidates":
-                still = done[active] < goal[active]
-            else:
-                still = (n_traced[active] < goal[active]) & (done[active] < limit[active])
-            active = active[still]
-        traced[rows] = n_traced
+                rule.start(R)
+            done = torch.zeros(R, dtype=torch.int64)
+            n_traced = torch.zeros(R, dtype=torch.int64)
+            goal, limit = target[rows], cap[rows]
+            active = torch.arange(R)
+            while active.numel():
+                A, ra = active.numel(), rows[active]
+                u = directions.sample(ra, done[active], K).reshape(-1, sampler.dims)  # (A*K, dims)
+                rec = sampler.sample(u, normals[ra, None].expand(A, K, 3).reshape(-1, 3))
+                slots = active.repeat_interleave(K)  # (A*K,) map of each candidate
+                if rule is not None:
+                    pixels, a = sampler.acceptance(slots, rec)
+                    keep = (rec.weight > 0) & sampler.roulette(ra, done[active], K, a, seed)
+                else:
+                    a = torch.ones_like(rec.weight)
+                    keep = rec.weight > 0
+                keep = keep.reshape(A, K)
+                if budget == "candidates":
+                    counted = j[None] < (goal[active] - done[active])[:, None]
+                else:  # stop at the goal-th traced ray, and at the cap
+                    before = torch.cumsum(keep, 1) - keep.to(torch.int64)  # kept ones earlier in the round
+                    counted = (before < (goal[active] - n_traced[active])[:, None]) & (j[None] < (limit[active] - done[active])[:, None])
+                keep &= counted
+                weight = torch.where(keep.reshape(-1), rec.weight / a, 0.0)  # (A*K,) roulette-weighted
+                idx, counts = traced_rays(weight, A)
+                Le_predicted = rec.Le[idx]
+                L, w = shade(scene, idx, traced_origins(origins[ra], counts), traced_directions(rec.wi, idx), rec.Le, weight)
+                if rule is not None and idx.numel():
+                    returned = L[idx] * (w[idx] > 0)[:, None]  # radiance the traced rays brought back
+                    base_weight = rec.weight[idx]
+                    rule.observe(Feedback(
+                        slots[idx], pixels[:, idx], a[idx], returned, Le_predicted,
+                        luminance(returned.to(torch.float64)) * base_weight, luminance(Le_predicted.to(torch.float64)) * base_weight,
+                    ))
+                if rule is not None:
+                    rule.count(active, counted.sum(1))
+                moments.add(ra, L.view(A, K, 3), w.view(A, K), counted)
+                done[active] += counted.sum(1)
+                n_traced[active] += counts
+                if budget == "candidates":
+                    still = done[active] < goal[active]
+                else:
+                    still = (n_traced[active] < goal[active]) & (done[active] < limit[active])
+                active = active[still]
+                bar.update(int(counted.sum()) if budget == "candidates" else int(counts.sum()))
+            traced[rows] = n_traced
     mean, var = moments.mean_and_variance()
     return GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time)

@@ -279,7 +279,7 @@ def run(
                 ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
             )
             if n < 0:
-                raise FloatingPointError("the paper rule produced a non-finite acceptance")
+                raise RuntimeError("internal error: an acceptance probability is not in (0, 1]; please report it")
             t1 = time.perf_counter()
             hit = trace(ws.ray_o[:n], ws.ray_d[:n]) if (trace is not None and n) else no_hit[:n]
             t2 = time.perf_counter()

@@ -281,7 +281,7 @@ def draw_round(
             int64 output, the buffer index of the slot's candidate 0 (-1: not traced).
 
     Returns:
-        Rays written to the buffers; -1 if the paper rule met a non-finite acceptance.
+        Rays written to the buffers; -1 if an acceptance is not in (0, 1] (NaN included).
     """
     G = points.shape[0]
     H, W, Gm, Gc = shape[0], shape[1], shape[2], shape[3]
@@ -417,9 +417,9 @@ def draw_round(
                         break
                 if a < MIN_AFFINITY:
                     a = MIN_AFFINITY
-                if not (a == a):
-                    return -1
             if rule_kind != NO_RULE:
+                if not (a > 0.0 and a <= 1.0):  # also catches NaN
+                    return -1
                 xi = hash_unit(hr, c)
                 if not (xi < a):
                     continue
