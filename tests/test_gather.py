@@ -18,9 +18,9 @@ SAMPLERS = ("env", "cosine", "mis", "mis-power")
 
 
 def make_sampler(name: str, env: ta.EnvironmentMap):
-    from torch_affinity.cli import make_base_sampler
+    from torch_affinity.samplers import make
 
-    return make_base_sampler(name, env)
+    return make(name, env)
 
 
 @pytest.mark.parametrize("sequence", ["halton", "random"])

@@ -20,7 +20,7 @@ from .envmap import EnvironmentMap
 from .gather import gather_irradiance
 from .io.points import load_points
 from .samplers import AffinitySampler
-from .samplers.build import BASE_SAMPLERS, SAMPLERS, make_base_sampler
+from .samplers.build import BASE_SAMPLERS, SAMPLERS, make
 from .scene import DEFAULT_RAY_EPSILON, Scene
 from .validation import (
     MAX_MAP_LEVELS,
@@ -39,7 +39,7 @@ from .validation import (
 MAX_POINTS_PER_SIDE = 1024
 """Largest grid of ``example --points-per-side`` (a million points)."""
 
-__all__ = ["BASE_SAMPLERS", "build_parser", "load_points", "main", "make_base_sampler", "save_npz_atomic"]
+__all__ = ["BASE_SAMPLERS", "build_parser", "load_points", "main", "save_npz_atomic"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -242,9 +242,9 @@ def _run_gather(args: argparse.Namespace) -> int:
     if args.sampler == "affinity":
         options = {"rule": args.rule, "resolution": args.resolution, "levels": args.levels, "tol": args.tol, "prior": args.prior,
                    "round_size": args.round, "floor": args.floor, "candidate_cost": args.candidate_cost}
-        sampler = AffinitySampler(make_base_sampler(args.base or "env", env, fraction), **{k: v for k, v in options.items() if v is not None})
+        sampler = AffinitySampler(make(args.base or "env", env, fraction), **{k: v for k, v in options.items() if v is not None})
     else:
-        sampler = make_base_sampler(args.sampler, env, fraction)
+        sampler = make(args.sampler, env, fraction)
     result = gather_irradiance(
         scene, positions, normals, sampler, args.rays, budget=args.budget, max_candidates=args.max_candidates,
         seed=args.seed, sequence=args.sequence, ray_epsilon=args.ray_epsilon,

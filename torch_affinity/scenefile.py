@@ -53,7 +53,7 @@ from .camera import PinholeCamera
 from .envmap import EnvironmentMap
 from .render import DEFAULT_ALBEDO
 from .samplers import AffinitySampler
-from .samplers.build import BASE_SAMPLERS, SAMPLERS, make_base_sampler
+from .samplers.build import BASE_SAMPLERS, SAMPLERS, make
 from .scene import Scene
 from .validation import FLOAT32_MAX, MAX_RAYS, check_float, check_int, check_vector
 
@@ -92,10 +92,10 @@ class SamplerSettings:
     seed: int = 0
 
     def build(self, env: EnvironmentMap):
-        """The direction sampler for ``env`` (via :func:`torch_affinity.samplers.build.make_base_sampler`)."""
+        """The direction sampler for ``env`` (via :func:`torch_affinity.samplers.make`)."""
         if self.name == "affinity":
-            return AffinitySampler(make_base_sampler(self.base, env), rule=self.rule)
-        return make_base_sampler(self.name, env)
+            return AffinitySampler(make(self.base, env), rule=self.rule)
+        return make(self.name, env)
 
 
 @dataclass

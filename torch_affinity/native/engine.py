@@ -35,6 +35,9 @@ from . import kernels as K
 DEFAULT_GROUP = 128
 """Points per group: their maps stay in cache, and one Embree call per round covers them all."""
 
+BUFFER_RAYS = 1 << 20
+"""Most rays one round of one group may append (the ray buffer of a thread: about 100 MB)."""
+
 HALTON_TABLE = 1 << 16
 """Counters below this read the radical inverses from a table (the values HaltonSequence uses)."""
 
@@ -238,6 +241,7 @@ def run(
     else:
         round_size = rule.round_size
     round_size = max(1, min(round_size, int(limit_np.max() if traced_budget else goal_np.max())))
+    group = max(1, min(group, BUFFER_RAYS // round_size))  # a round's rays stay within the buffer
     pixels = int((2 * rule.heights * rule.heights).sum())
     budget = K.TRACED if traced_budget else K.CANDIDATES
 

@@ -2,12 +2,15 @@
 
 from .affinity import AffinitySampler, luminance_ratio
 from .base import AcceptanceRule, DirectionSampler, Feedback
+from .build import BASE_SAMPLERS, SAMPLERS, make
 from .cosine import CosineSampler
 from .environment import EnvironmentSampler
 from .mixture import MixtureSampler, PowerMISSampler
 from .record import DirectionSample
 
 __all__ = [
+    "BASE_SAMPLERS",
+    "SAMPLERS",
     "AcceptanceRule",
     "AffinitySampler",
     "CosineSampler",
@@ -18,4 +21,5 @@ __all__ = [
     "MixtureSampler",
     "PowerMISSampler",
     "luminance_ratio",
+    "make",
 ]

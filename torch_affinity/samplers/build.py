@@ -15,7 +15,7 @@ SAMPLERS = (*BASE_SAMPLERS, "mis-power", "affinity")
 """Every sampler name."""
 
 
-def make_base_sampler(name: str, env: EnvironmentMap, mis_fraction: float = 0.5):
+def make(name: str, env: EnvironmentMap, mis_fraction: float = 0.5):
     """The sampler ``env``, ``cosine``, ``mis`` (one-sample mixture of env and cosine with
     probability ``mis_fraction`` of env) or ``mis-power`` for a map.
 
@@ -33,4 +33,4 @@ def make_base_sampler(name: str, env: EnvironmentMap, mis_fraction: float = 0.5)
     return PowerMISSampler(EnvironmentSampler(env), CosineSampler(env))
 
 
-__all__ = ["BASE_SAMPLERS", "SAMPLERS", "make_base_sampler"]
+__all__ = ["BASE_SAMPLERS", "SAMPLERS", "make"]
