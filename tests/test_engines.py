@@ -204,3 +204,20 @@ def test_counters_beyond_int32_match_the_reference() -> None:
     h = int(hash32(point ^ key))
     got = np.array([kernels.hash_unit(h, int(c)) for c in counters])
     assert np.array_equal(got, want)
+
+
+def test_cli_engine_option(tmp_path) -> None:
+    """``gather --engine torch`` and the default native engine write the same counts."""
+    from torch_affinity.cli import main
+
+    assert main(["example", str(tmp_path / "demo"), "--points-per-side", "4"]) == 0
+    demo = tmp_path / "demo"
+    outs = {}
+    for engine in ("native", "torch"):
+        out = tmp_path / f"{engine}.npz"
+        argv = ["gather", "--env", str(demo / "env.exr"), "--mesh", str(demo / "scene.glb"), "--points", str(demo / "points.npz"),
+                "--sampler", "affinity", "--rays", "32", "--engine", engine, "--threads", "1", "--out", str(out)]
+        assert main(argv) == 0
+        outs[engine] = np.load(out)
+    assert np.array_equal(outs["native"]["traced"], outs["torch"]["traced"])
+    np.testing.assert_allclose(outs["native"]["irradiance"], outs["torch"]["irradiance"], rtol=RTOL, atol=0)

@@ -191,7 +191,9 @@ def _add_gather(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ray-epsilon", type=float, default=DEFAULT_RAY_EPSILON,
                    help=f"absolute floor of the ray-origin offset (default {DEFAULT_RAY_EPSILON:g}; "
                         "the offset is otherwise 64 float32 ulps of the point's coordinates)")
-    p.add_argument("--threads", type=int, default=None, help="ray-tracing threads (default: all cores)")
+    p.add_argument("--threads", type=int, default=None, help="threads of the engine and of ray tracing (default: all cores)")
+    p.add_argument("--engine", choices=("native", "torch"), default=None,
+                   help="native (default: the compiled loop) or torch (the tensorized reference engine)")
 
 
 def _check_gather_options(args: argparse.Namespace) -> None:
@@ -247,7 +249,7 @@ def _run_gather(args: argparse.Namespace) -> int:
         sampler = make(args.sampler, env, fraction)
     result = gather_irradiance(
         scene, positions, normals, sampler, args.rays, budget=args.budget, max_candidates=args.max_candidates,
-        seed=args.seed, sequence=args.sequence, ray_epsilon=args.ray_epsilon,
+        seed=args.seed, sequence=args.sequence, ray_epsilon=args.ray_epsilon, engine=args.engine, threads=args.threads,
     )
     save_npz_atomic(
         args.out,

@@ -420,8 +420,7 @@ def draw_round(
             if rule_kind != NO_RULE:
                 if not (a > 0.0 and a <= 1.0):  # also catches NaN
                     return -1
-                xi = hash_unit(hr, c)
-                if not (xi < a):
+                if a < 1.0 and not (hash_unit(hr, c) < a):  # xi < 1 always: no uniform needed at a = 1
                     continue
             # Kept: append the ray.
             if j == 0:
