@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> None:
     ref = render(scene, env, cam, ref_s, args.reference, seed=10_000, sequence="random")
     print(f"  {ref.seconds:.1f} s", flush=True)
 
-    # warm-up (torch.compile of the sampling kernels, Embree caches)
+    # warm-up (loads the compiled native engine, Embree caches)
     render(scene, env, cam, env_s, args.rays, seed=99)
     render(scene, env, cam, aff, args.rays, seed=99)
 

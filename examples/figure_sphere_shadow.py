@@ -63,7 +63,9 @@ def point_inset(scene, env, pos, nrm, rule: str, rays: int, seed: int):
     """Affinity map (h, 2h) of the finest level and the candidates of a one-point gather."""
     sampler = make_sampler(env, rule)
     P, N = pos.reshape(1, 3).float(), nrm.reshape(1, 3).float()
-    result = ta.gather_irradiance(scene, P, N, sampler, rays, seed=seed)
+    # The torch engine keeps the point's map in the sampler's rule (the native one keeps maps per
+    # thread); both make the same decisions.
+    result = ta.gather_irradiance(scene, P, N, sampler, rays, seed=seed, engine="torch")
     amap = sampler.rule.map
     h = amap.heights[0]
     theta = (torch.arange(h, dtype=torch.float64) + 0.5) * math.pi / h
