@@ -328,3 +328,14 @@ def test_camera_too_large_is_refused_before_allocating() -> None:
         PinholeCamera((0, -3, 2), (0, 0, 0), (0, 0, 1), 40.0, 100000, 100000)
     with pytest.raises(ValueError, match="GiB"):
         PinholeCamera((0, -3, 2), (0, 0, 0), (0, 0, 1), 40.0, 30000, 30000)
+
+
+def test_radiance_stays_with_its_mesh_when_an_empty_mesh_is_dropped() -> None:
+    """An empty mesh before an emitting one: the radiance must not slide onto the wrong mesh."""
+    empty = trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), process=False)
+    lamp = quad((0.0, 0.0, 1.0), 0.5)
+    scene = Scene.from_trimesh([empty, lamp], radiance=np.array([[0.0, 0.0, 0.0], [7.0, 7.0, 7.0]]))
+    hit, L = scene.hit_radiance(torch.tensor([[0.0, 0.0, 0.0]]), torch.tensor([[0.0, 0.0, 1.0]]))
+    assert hit.tolist() == [1] and L.tolist() == [[7.0, 7.0, 7.0]]
+    with pytest.raises(ValueError, match="2 RGB triples"):
+        Scene.from_trimesh([empty, lamp], radiance=np.ones(3))

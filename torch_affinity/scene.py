@@ -119,7 +119,7 @@ class Scene:
         """Merge one mesh, a list of meshes, or a trimesh scene (transforms applied).
 
         ``radiance`` gives one RGB triple per mesh, in the order of the list or of the scene's
-        geometry nodes (``Scene.dump()``).
+        geometry nodes (``Scene.dump()``); meshes without faces are dropped with their triple.
         """
         if isinstance(geometry, trimesh.Scene):
             meshes = [m for m in geometry.dump() if isinstance(m, trimesh.Trimesh)]
@@ -127,6 +127,11 @@ class Scene:
             meshes = [geometry]
         else:
             meshes = list(geometry)
+        if radiance is not None:  # one triple per mesh given, empty meshes included: keep them aligned
+            radiance = np.asarray(radiance, np.float64)
+            if radiance.size != 3 * len(meshes):
+                raise ValueError(f"occluder radiance must be {len(meshes)} RGB triples (one per mesh), got {radiance.size} values")
+            radiance = radiance.reshape(-1, 3)[[k for k, m in enumerate(meshes) if len(m.faces)]]
         meshes = [m for m in meshes if len(m.faces)]
         if not meshes:
             raise ValueError("mesh is empty: no triangles found")
