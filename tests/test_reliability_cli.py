@@ -208,3 +208,26 @@ def test_ctrl_c_during_gather_exits_130(example: Path, tmp_path: Path) -> None:
         proc.kill()
     assert "interrupted; rerun the same command to resume" in err and "Traceback" not in err
     assert os.listdir(tmp_path) == []
+
+
+def test_ctrl_c_stops_every_native_worker(tmp_path: Path) -> None:
+    """Several groups of points on two worker threads: Ctrl-C stops them all at once (no wait for
+    the queued groups), exit 130, nothing written."""
+    from torch_affinity.cli import main
+
+    assert main(["example", str(tmp_path / "demo"), "--points-per-side", "24"]) == 0  # 576 points: 5 groups
+    demo, out = tmp_path / "demo", tmp_path / "o.npz"
+    argv = ["gather", "--env", str(demo / "env.exr"), "--mesh", str(demo / "scene.glb"), "--points", str(demo / "points.npz"),
+            "--sampler", "affinity", "--rays", str(1 << 20), "--threads", "2", "--out", str(out)]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "torch_affinity", *argv], cwd=REPO, env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        first = proc.stderr.read(1)  # the progress bar appears after 2 s: the gather is running
+        assert first
+        proc.send_signal(signal.SIGINT)
+        err = first + proc.stderr.read()
+        assert proc.wait(30) == 130
+    finally:
+        proc.kill()
+    assert "interrupted; rerun the same command to resume" in err and "Traceback" not in err
+    assert not out.exists()

@@ -173,7 +173,7 @@ def gather_irradiance(
     if engine != "torch" and runs_natively:
         origins = offset_origins(positions, normals, ray_epsilon)
         total = int(goal.sum())
-        with progress_bar(P, "point", progress and total > PROGRESS_CANDIDATES) as bar:
+        with progress_bar(total, "ray" if traced_budget else "candidate", progress and total > PROGRESS_CANDIDATES) as bar:
             sums = native.run(
                 scene, normals, origins, sampler, goal, cap, traced_budget=traced_budget, seed=seed, sequence=sequence, threads=threads,
                 group_size=group_size, progress=bar.update,

@@ -197,7 +197,8 @@ def run(
         seed, sequence: as in :func:`~torch_affinity.gather_irradiance`.
         threads: worker threads (default: the CPU count); results do not depend on it.
         group_size: points per group; results do not depend on it.
-        progress: optional callable receiving the number of points finished by each group.
+        progress: optional callable receiving, after every round of a group, the candidates it
+            counted (the rays it traced with ``traced_budget``).
         timings: optional dict receiving the seconds spent in ``"draw"``, ``"trace"`` and
             ``"update"`` (summed over threads; for benchmarks).
 
@@ -274,6 +275,8 @@ def run(
         still = G
         clock = [0.0, 0.0, 0.0]
         while still:
+            if stop.is_set():  # another group failed, or the caller was interrupted
+                return 0
             t0 = time.perf_counter()
             n = K.draw_round(
                 points, active, round_size, budget, goal_np, limit_np, done, sums.traced, normals_np, origins_np,
@@ -296,6 +299,8 @@ def run(
             if still < 0:
                 raise ValueError("ratings must be finite and non-negative")
             t3 = time.perf_counter()
+            if progress is not None:
+                progress(n if traced_budget else int(ws.counted[:G].sum()))
             clock[0] += t1 - t0
             clock[1] += t2 - t1
             clock[2] += t3 - t2
@@ -303,17 +308,23 @@ def run(
             with lock:
                 for key, seconds in zip(("draw", "trace", "update"), clock):
                     timings[key] = timings.get(key, 0.0) + seconds
-        if progress is not None:
-            progress(G)
         return G
 
     starts = range(0, P, group)
     threads = max(1, int(threads or os.cpu_count() or 1))
+    stop = threading.Event()
     if threads == 1 or len(starts) == 1:
         for g0 in starts:
             run_group(g0)
-    else:
-        with ThreadPoolExecutor(min(threads, len(starts))) as pool:
-            for _ in pool.map(run_group, starts):
-                pass
+        return sums
+    with ThreadPoolExecutor(min(threads, len(starts))) as pool:
+        futures = [pool.submit(run_group, g0) for g0 in starts]
+        try:
+            for future in futures:
+                future.result()
+        except BaseException:  # an error or Ctrl-C: the workers stop at their next round
+            stop.set()
+            for future in futures:
+                future.cancel()
+            raise
     return sums
