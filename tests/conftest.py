@@ -6,7 +6,7 @@ Fixtures (opt in per module with ``pytestmark = pytest.mark.usefixtures(...)``):
   machine two OpenMP threads spin-wait for a busy core and small ops run many times slower).
 
 Helpers (``from conftest import ...``): :func:`up_points`, :func:`pixel_cosine_integral`,
-:func:`half_plane_occluder`, and :data:`REPO`.
+:func:`half_plane_occluder`, :func:`cli_fails`, :func:`interrupted_cli`, and :data:`REPO`.
 """
 
 from __future__ import annotations
@@ -65,3 +65,39 @@ def half_plane_occluder(edge_phi_deg: float, height: float = 1.0) -> trimesh.Tri
     big = HALF_PLANE_SIZE
     v = np.array([big * e, big * e + big * m, -big * e + big * m, -big * e]) + np.array([0, 0, height])
     return trimesh.Trimesh(v, np.array([[0, 1, 2], [0, 2, 3]]), process=False)
+
+
+def cli_fails(argv: list[str], capsys: pytest.CaptureFixture, *fragments: str) -> str:
+    """Run the command line in-process; it must exit 1 with an ``error:`` message (no traceback)
+    holding every fragment. Returns the message."""
+    from torch_affinity.cli import main
+
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "Traceback" not in err, err
+    for fragment in fragments:
+        assert fragment in err, (fragment, err)
+    return err
+
+
+def interrupted_cli(argv: list[str]) -> str:
+    """Run ``python -m torch_affinity ARGV`` in a subprocess, send Ctrl-C once it shows output on
+    stderr (a progress bar after 2 s: the work is running), and require exit status 130 with the
+    resume hint and no traceback. Returns stderr."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "torch_affinity", *argv], cwd=REPO, env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        first = proc.stderr.read(1)
+        assert first
+        proc.send_signal(signal.SIGINT)
+        err = first + proc.stderr.read()
+        assert proc.wait(60) == 130
+    finally:
+        proc.kill()
+    assert "interrupted; rerun the same command to resume" in err and "Traceback" not in err
+    return err

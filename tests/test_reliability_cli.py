@@ -4,18 +4,14 @@ from __future__ import annotations
 
 import os
 import pickle
-import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
 
+from conftest import cli_fails, interrupted_cli
 from torch_affinity.cli import commit_outputs, main
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -30,13 +26,7 @@ def gather(example: Path, out: Path, *extra: str, sampler: str = "affinity", ray
             "--points", str(paths.get("points", example / "points.npz")), "--sampler", sampler, "--rays", rays, "--out", str(out), *extra]
 
 
-def fails(argv: list[str], capsys, *fragments: str) -> str:
-    assert main(argv) == 1
-    err = capsys.readouterr().err
-    assert err.startswith("error: ") and "Traceback" not in err, err
-    for fragment in fragments:
-        assert fragment in err, (fragment, err)
-    return err
+fails = cli_fails
 
 
 def assert_nothing_at(path: Path) -> None:
@@ -195,18 +185,7 @@ def test_commit_outputs_restores_every_old_file(tmp_path: Path) -> None:
 
 def test_ctrl_c_during_gather_exits_130(example: Path, tmp_path: Path) -> None:
     out = tmp_path / "o.npz"
-    argv = gather(example, out, sampler="env", rays=str(1 << 24))
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen([sys.executable, "-m", "torch_affinity", *argv], cwd=REPO, env=env, stderr=subprocess.PIPE, text=True)
-    try:
-        first = proc.stderr.read(1)  # the progress bar appears after 2 s: the gather is running
-        assert first
-        proc.send_signal(signal.SIGINT)
-        err = first + proc.stderr.read()
-        assert proc.wait(60) == 130
-    finally:
-        proc.kill()
-    assert "interrupted; rerun the same command to resume" in err and "Traceback" not in err
+    interrupted_cli(gather(example, out, sampler="env", rays=str(1 << 24)))
     assert os.listdir(tmp_path) == []
 
 
@@ -217,17 +196,6 @@ def test_ctrl_c_stops_every_native_worker(tmp_path: Path) -> None:
 
     assert main(["example", str(tmp_path / "demo"), "--points-per-side", "24"]) == 0  # 576 points: 5 groups
     demo, out = tmp_path / "demo", tmp_path / "o.npz"
-    argv = ["gather", "--env", str(demo / "env.exr"), "--mesh", str(demo / "scene.glb"), "--points", str(demo / "points.npz"),
-            "--sampler", "affinity", "--rays", str(1 << 20), "--threads", "2", "--out", str(out)]
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen([sys.executable, "-m", "torch_affinity", *argv], cwd=REPO, env=env, stderr=subprocess.PIPE, text=True)
-    try:
-        first = proc.stderr.read(1)  # the progress bar appears after 2 s: the gather is running
-        assert first
-        proc.send_signal(signal.SIGINT)
-        err = first + proc.stderr.read()
-        assert proc.wait(30) == 130
-    finally:
-        proc.kill()
-    assert "interrupted; rerun the same command to resume" in err and "Traceback" not in err
+    interrupted_cli(["gather", "--env", str(demo / "env.exr"), "--mesh", str(demo / "scene.glb"), "--points", str(demo / "points.npz"),
+                     "--sampler", "affinity", "--rays", str(1 << 20), "--threads", "2", "--out", str(out)])
     assert not out.exists()

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import cli_fails
 from torch_affinity.cli import main
 from torch_affinity.io.exr import read_exr, read_exr_header, write_exr
 from torch_affinity.scenefile import load_scene_file
@@ -60,13 +61,7 @@ def scene_file(d: Path, name: str, *, env: str = "sky.exr", albedo: str = "[0.5,
     return path
 
 
-def fails(argv: list[str], capsys, *fragments: str) -> str:
-    assert main(argv) == 1
-    err = capsys.readouterr().err
-    assert err.startswith("error: ") and "Traceback" not in err, err
-    for fragment in fragments:
-        assert fragment in err, (fragment, err)
-    return err
+fails = cli_fails
 
 
 def assert_exr_has_no_nan(path: Path) -> None:

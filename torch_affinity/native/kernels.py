@@ -102,15 +102,7 @@ def clamp(x, lo, hi):
 @_inline
 def env_pixel(wx, wy, wz, R, H, W):
     """``EnvironmentMap.pixel_index`` of one world direction: map frame, angles, (row, col)."""
-    mx = wx * R[0] + wy * R[3] + wz * R[6]
-    my = wx * R[1] + wy * R[4] + wz * R[7]
-    mz = wx * R[2] + wy * R[5] + wz * R[8]
-    theta = math.acos(clamp(mz, -1.0, 1.0))
-    phi = math.atan2(my, mx)
-    if phi < 0:
-        phi += TWO_PI
-    if phi >= TWO_PI:
-        phi = 0.0
+    theta, phi = map_angles(wx, wy, wz, R)
     row = int(theta * (H / math.pi))
     col = int(phi * (W / TWO_PI))
     return clamp(row, 0, H - 1), clamp(col, 0, W - 1)
