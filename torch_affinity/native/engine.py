@@ -156,6 +156,7 @@ class _Workspace:
         self.ray_Le = np.empty((rays, 3), np.float32)
         self.counted = np.zeros(group, np.int64)
         self.first_ray = np.zeros(group, np.int64)
+        self.traced_here = np.zeros(group, np.int64)
 
 
 @dataclass
@@ -294,7 +295,7 @@ def run(
                 points, active, budget, goal_np, limit_np, n, hit, emissive, face_radiance,
                 ws.ray_slot, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
                 sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, done,
-                rule.kind, current, ws.cells, stats, rule.heights, rule.offsets, rule.row_terms, rule.col_cells, rule.nested, R,
+                rule.kind, current, ws.cells, stats, rule.heights, rule.offsets, rule.row_terms, rule.col_cells, rule.nested, R, ws.traced_here,
             )
             if still < 0:
                 raise ValueError("ratings must be finite and non-negative")

@@ -32,8 +32,10 @@ MIN_AFFINITY = 1e-6
 LUM_R, LUM_G, LUM_B = 0.2126, 0.7152, 0.0722
 MASK32 = 0xFFFFFFFF
 
-_jit = njit(cache=True, nogil=True, error_model="numpy")
-_inline = njit(cache=True, nogil=True, error_model="numpy", inline="always")
+# No reference counting (``_nrt=False``): the kernels allocate nothing, and without it every array
+# handed to an inlined helper costs an atomic incref/decref pair per candidate (about 10 ns).
+_jit = njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
+_inline = njit(cache=True, nogil=True, error_model="numpy", inline="always", _nrt=False)
 
 
 @_inline
@@ -114,7 +116,7 @@ SMALL_ANGLE = 0.05
 
 
 @_inline
-def sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, col_cos, col_sin, step):
+def sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, identity, col_cos, col_sin, step):
     """``samplers.environment._choose_pixels`` and ``_directions`` for one candidate.
 
     The sine and cosine of the in-pixel azimuth come from the column edge's tabulated values and
@@ -152,6 +154,8 @@ def sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W,
     sin_t = math.sqrt(max(1.0 - cos_t * cos_t, 0.0))
     a = sin_t * cos_p
     b = sin_t * sin_p
+    if identity:  # exactly what the rotation gives for R = I (1 * a + 0 * b + 0 * c == a)
+        return a, b, cos_t, row, col
     x = R[0] * a + R[1] * b + R[2] * cos_t
     y = R[3] * a + R[4] * b + R[5] * cos_t
     z = R[6] * a + R[7] * b + R[8] * cos_t
@@ -278,6 +282,7 @@ def draw_round(
     G = points.shape[0]
     H, W, Gm, Gc = shape[0], shape[1], shape[2], shape[3]
     step = TWO_PI / W
+    identity = R[0] == 1.0 and R[4] == 1.0 and R[8] == 1.0 and R[1] == 0.0 and R[2] == 0.0 and R[3] == 0.0 and R[5] == 0.0 and R[6] == 0.0 and R[7] == 0.0
     n_rays = 0
     prior, floor_, cost = rule_f[0], rule_f[2], rule_f[3]
     fine_levels = False
@@ -294,6 +299,7 @@ def draw_round(
             continue
         p = points[g]
         nx, ny, nz = normals[p, 0], normals[p, 1], normals[p, 2]
+        ox, oy, oz = origins[p, 0], origins[p, 1], origins[p, 2]
         start = done[p]
         # Per-point numbers: Halton shifts (dims 0, 1) or random-stream point hashes.
         h0 = hash32(p ^ keys[0])
@@ -341,7 +347,7 @@ def draw_round(
                 u1 = hash_unit(h1, c)
             # Base sample; (er, ec) is the environment pixel of the direction.
             if samp_kind == ENV:
-                x, y, z, er, ec = sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, col_cos, col_sin, step)
+                x, y, z, er, ec = sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, identity, col_cos, col_sin, step)
                 pdf = pixel_pdf[er * W + ec]
                 cos = x * nx + y * ny + z * nz
                 bw = cos / pdf if (cos > 0 and pdf > 0) else 0.0
@@ -353,7 +359,7 @@ def draw_round(
                 if u0 < fraction:
                     v0 = u0 / (fraction if fraction > 1e-300 else 1e-300)
                     v0 = clamp(v0, 0.0, MIX_TOP)
-                    x, y, z, er, ec = sample_env(v0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, col_cos, col_sin, step)
+                    x, y, z, er, ec = sample_env(v0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, identity, col_cos, col_sin, step)
                     pa = pixel_pdf[er * W + ec]
                     cs = x * nx + y * ny + z * nz
                     pb = (cs if cs > 0.0 else 0.0) * INV_PI
@@ -419,19 +425,21 @@ def draw_round(
                 first_ray[g] = n_rays
             pix = er * W + ec
             ray_slot[n_rays] = g
-            ray_o[n_rays, 0] = origins[p, 0]
-            ray_o[n_rays, 1] = origins[p, 1]
-            ray_o[n_rays, 2] = origins[p, 2]
+            ray_o[n_rays, 0] = ox
+            ray_o[n_rays, 1] = oy
+            ray_o[n_rays, 2] = oz
             ray_d[n_rays, 0] = np.float32(x)
             ray_d[n_rays, 1] = np.float32(y)
             ray_d[n_rays, 2] = np.float32(z)
-            ray_wi[n_rays, 0] = x
-            ray_wi[n_rays, 1] = y
-            ray_wi[n_rays, 2] = z
-            ray_er[n_rays] = er
-            ray_ec[n_rays] = ec
-            ray_bw[n_rays] = bw
-            ray_a[n_rays] = a
+            if rule_kind != NO_RULE:  # what only the rule's update reads
+                if fine_levels:
+                    ray_wi[n_rays, 0] = x
+                    ray_wi[n_rays, 1] = y
+                    ray_wi[n_rays, 2] = z
+                ray_er[n_rays] = er
+                ray_ec[n_rays] = ec
+                ray_bw[n_rays] = bw
+                ray_a[n_rays] = a
             ray_w[n_rays] = bw / a
             ray_Le[n_rays, 0] = rgb[pix, 0]
             ray_Le[n_rays, 1] = rgb[pix, 1]
@@ -447,7 +455,7 @@ def update_round(
     points, active, budget, goal, limit, n_rays, hit, emissive, face_radiance,
     ray_slot, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
     count, shift, sum1, sum2, n_traced, done,
-    rule_kind, current, cells, stats, heights, offsets, row_terms, col_cells, nested, R,
+    rule_kind, current, cells, stats, heights, offsets, row_terms, col_cells, nested, R, traced_buffer,
 ):
     """Fold one round's trace into the moments, the traced counts and the rule's state.
 
@@ -460,7 +468,7 @@ def update_round(
         count, shift, sum1, sum2: (P,) int64 and (P, 3) float64 moments (``gather._Moments``).
         n_traced, done: (P,) int64 totals, advanced here.
         rule_kind .. nested: the rule's state, as in :func:`draw_round`; R: (9,) float64
-            the map-to-world rotation.
+            the map-to-world rotation; traced_buffer: (G,) int64 scratch.
 
     Returns:
         The slots still active, or -1 when a rating is negative or not finite.
@@ -492,7 +500,9 @@ def update_round(
                 elif hit[r] != 0:
                     for ch in range(3):
                         shift[p, ch] = np.float64(ray_Le[r, ch]) * w
-    traced_here = np.zeros(G, np.int64)
+    traced_here = traced_buffer
+    for g in range(G):
+        traced_here[g] = 0
     for r in range(n_rays):
         g = ray_slot[r]
         p = points[g]
