@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import cli_fails
+from conftest import cli_fails, interrupted_cli
 from torch_affinity.cli import main
 from torch_affinity.io.exr import read_exr, read_exr_header, write_exr
 from torch_affinity.scenefile import load_scene_file
@@ -224,3 +224,22 @@ def test_generate_budgets(tmp_path: Path, assets: Path, capsys) -> None:
     fails(["generate", str(jobs), "--out", str(out), "--noisy", "64", "--target", "4"], capsys, "--target (4) must exceed", "64")
     fails(["generate", str(jobs), "--out", str(out), "--noisy", "0", "--target", "4"], capsys, "--noisy")
     assert not out.exists()
+
+
+def test_ctrl_c_during_generate_exits_130(tmp_path: Path, assets: Path) -> None:
+    for name in ("sky.exr", "ground.ply"):
+        (tmp_path / name).write_bytes((assets / name).read_bytes())
+    scene_file(tmp_path, "a.toml", sampler='name = "env"', width=64)
+    jobs = jobs_file(tmp_path, "a.toml")
+    interrupted_cli(["generate", str(jobs), "--out", str(tmp_path / "data"), "--noisy", "1", "--target", str(1 << 20)])
+    assert not any(name.startswith(".") for _, _, files in os.walk(tmp_path / "data") for name in files)  # no temporaries left
+
+
+def test_write_error_on_out_names_the_output(capsys, tmp_path: Path) -> None:
+    """A real write failure (a file in /proc cannot be created, even by root) names --out's path,
+    not an internal temporary file."""
+    assert main(["example", str(tmp_path / "demo"), "--points-per-side", "2"]) == 0
+    demo = tmp_path / "demo"
+    err = fails(["gather", "--env", str(demo / "env.exr"), "--points", str(demo / "points.npz"), "--sampler", "env", "--rays", "4",
+                 "--out", "/proc/out.npz"], capsys, "/proc/out.npz")
+    assert ".tmp" not in err
