@@ -53,7 +53,8 @@ def _key(seed: int, stream: int, dim: int) -> int:
 class _Base:
     kind: int
     fraction: float
-    env: EnvironmentSampler
+    env: EnvironmentMap
+    sampler: EnvironmentSampler | None  # its tables (None for the cosine sampler: it reads only the map)
 
 
 @dataclass
@@ -72,13 +73,13 @@ class _Rule:
 def _base(sampler) -> _Base | None:
     """The native description of a base sampler, or None when the native loop cannot run it."""
     if type(sampler) is EnvironmentSampler:
-        return _Base(K.ENV, 1.0, sampler)
+        return _Base(K.ENV, 1.0, sampler.env, sampler)
     if type(sampler) is CosineSampler:
-        return _Base(K.COSINE, 0.0, EnvironmentSampler(sampler.env))
+        return _Base(K.COSINE, 0.0, sampler.env, None)
     if type(sampler) is MixtureSampler and type(sampler.a) is EnvironmentSampler and type(sampler.b) is CosineSampler:
         if sampler.b.env is not sampler.a.env:
             return None
-        return _Base(K.MIXTURE, sampler.fraction, sampler.a)
+        return _Base(K.MIXTURE, sampler.fraction, sampler.a.env, sampler.a)
     return None
 
 
@@ -115,7 +116,7 @@ def supports(sampler: DirectionSampler) -> bool:
     (environment first, one map), bare or under an :class:`AffinitySampler` with either rule and
     the default rating. Other samplers run on the torch engine."""
     base = _base(sampler.base if isinstance(sampler, AffinitySampler) else sampler)
-    return base is not None and _rule(sampler, base.env.env) is not None
+    return base is not None and _rule(sampler, base.env) is not None
 
 
 _announced = False
@@ -207,7 +208,7 @@ def run(
         The per-point sums (:class:`NativeSums`).
     """
     base = _base(sampler.base if isinstance(sampler, AffinitySampler) else sampler)
-    rule = _rule(sampler, base.env.env) if base is not None else None
+    rule = _rule(sampler, base.env) if base is not None else None
     if base is None or rule is None:
         raise ValueError(f"the native engine cannot run {type(sampler).__name__}; use engine='torch'")
     _announce_compilation()
@@ -221,15 +222,21 @@ def run(
     if P == 0:
         return sums
 
-    env = base.env
-    dist = env.distribution
-    marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf = (
-        np.ascontiguousarray(t.numpy()) for t in (dist.marginal, dist.marginal_guide, dist.conditional, dist.conditional_guide, env.cos_edges, env.pixel_pdf)
-    )
-    shape = np.array(dist.shape(), np.int64)
-    R = np.ascontiguousarray(env.to_world.numpy(), np.float64)
-    rgb = np.ascontiguousarray(env.env._flat_rgb.numpy(), np.float32)
-    col_phi = np.arange(dist.cols) * (2.0 * np.pi / dist.cols)
+    env, H, W = base.env, base.env.height, base.env.width
+    if base.sampler is not None:
+        dist = base.sampler.distribution
+        marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf = (
+            np.ascontiguousarray(t.numpy())
+            for t in (dist.marginal, dist.marginal_guide, dist.conditional, dist.conditional_guide, base.sampler.cos_edges, base.sampler.pixel_pdf)
+        )
+        shape = np.array(dist.shape(), np.int64)
+    else:  # the cosine sampler draws no pixel: empty tables, never read
+        marginal, conditional, cos_edges, pixel_pdf = (np.zeros(2) for _ in range(4))
+        m_guide, c_guide = np.zeros(2, np.int32), np.zeros(2, np.int32)
+        shape = np.array([H, W, 1, 1, 0, 0], np.int64)
+    R = np.ascontiguousarray(env.to_world.reshape(-1).numpy(), np.float64)
+    rgb = np.ascontiguousarray(env._flat_rgb.numpy(), np.float32)
+    col_phi = np.arange(W) * (2.0 * np.pi / W)
     col_cos, col_sin = np.cos(col_phi), np.sin(col_phi)
     seq_kind = {"halton": K.HALTON, "random": K.RANDOM}[sequence]
     stream = 0 if seq_kind == K.HALTON else 1
