@@ -144,7 +144,7 @@ class _Workspace:
         self.current = np.zeros(group, np.float64)
         self.cells = np.zeros((group * pixels, 4), np.float64)
         self.cells[:, 0] = -1.0
-        self.stats = np.zeros((group, 4), np.float64)
+        self.stats = np.zeros((group, 5), np.float64)
         self.ray_slot = np.empty(rays, np.int64)
         self.ray_o = np.empty((rays, 3), np.float32)
         self.ray_d = np.empty((rays, 3), np.float32)

@@ -262,8 +262,8 @@ def draw_round(
         rule_kind: the acceptance rule; current: (G,) float64 epoch of each slot's map;
             cells: (G * pixels, 4) float64 map records (epoch, then the channels: ``sum r w``,
             ``sum w``, and the efficient rule's ``sum u_pred^2 w``), one cache line each; a
-            record whose epoch is not its slot's is empty; stats: (G, 4) float64 per-slot
-            sums of the efficient rule (candidates, u / a, u^2 / a, u_pred^2 / a); rule_f: (4,)
+            record whose epoch is not its slot's is empty; stats: (G, 5) float64 per-slot
+            sums of the efficient rule (candidates, u / a, u^2 / a, u_pred^2 / a, 1 / a); rule_f: (4,)
             float64 (prior, tol, floor, cost); heights, offsets, a_min: (levels,) the pyramid
             (one level for the efficient rule); row_terms, col_cells: (levels, H) and
             (levels, W) int64: ``offset + cell row * 2h`` of every environment row and the cell
@@ -325,6 +325,11 @@ def draw_round(
             prior_m2 = prior * m2
             mp = stats[g, 3]
             inv_pred = 1.0 / (mp if mp > 1e-300 else 1e-300)
+            # Every cell's weight sum t is at most the point's total (positive terms, monotone
+            # rounding) and its s2 at least 0, so a >= scale sqrt(prior_m2 / (total + prior)):
+            # when that is >= 1 every acceptance of the round is exactly 1 (no map lookup needed).
+            if scale > 0 and scale * math.sqrt(prior_m2 / (stats[g, 4] + prior)) >= 1.0:
+                scale = 0.0
         if budget == CANDIDATES:
             remaining = goal[p] - start
             k_max = K if K < remaining else remaining
@@ -577,6 +582,7 @@ def update_round(
             stats[g, 1] += u / a
             stats[g, 2] += uu / a
             stats[g, 3] += u_pred * u_pred / a
+            stats[g, 4] += inv_a
     # Candidates counted but not traced: value 0, d = -shift.
     for g in range(G):
         p = points[g]
