@@ -221,3 +221,13 @@ def test_cli_engine_option(tmp_path) -> None:
         outs[engine] = np.load(out)
     assert np.array_equal(outs["native"]["traced"], outs["torch"]["traced"])
     np.testing.assert_allclose(outs["native"]["irradiance"], outs["torch"]["irradiance"], rtol=RTOL, atol=0)
+
+
+def test_big_maps_shrink_the_native_groups() -> None:
+    """A 1024-row map is 64 MB a point: the native engine holds only a few of them per thread and
+    still gives the reference's answer."""
+    env = ta.EnvironmentMap(scenes.sky_map(16))
+    pos = torch.zeros(6, 3)
+    nrm = torch.tensor([[0.0, 0.0, 1.0]] * 6)
+    make = lambda: ta.AffinitySampler(ta.EnvironmentSampler(env), resolution=1024)  # noqa: E731
+    assert_same(ta.gather_irradiance(None, pos, nrm, make(), 8, seed=1), ta.gather_irradiance(None, pos, nrm, make(), 8, seed=1, engine="torch"))

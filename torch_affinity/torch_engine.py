@@ -20,6 +20,7 @@ import torch
 
 from .envmap import luminance
 from .estimator import PROGRESS_CANDIDATES, GatherResult, Moments, progress_bar, shade, traced_directions, traced_origins, traced_rays
+from .samplers.affinity import AffinitySampler
 from .samplers.base import DirectionSampler, Feedback
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
 from .sequences import make_sequence
@@ -111,13 +112,14 @@ def gather_rounds(
     """
     P = positions.shape[0]
     target = torch.as_tensor(rays, dtype=torch.int64).expand(P).clone() if P else torch.zeros(0, dtype=torch.int64)
-    rule = getattr(sampler, "rule", None)
+    adaptive = isinstance(sampler, AffinitySampler)
+    rule = sampler.rule if adaptive else None
     cap = torch.full((P,), max_candidates or 0, dtype=torch.int64) if max_candidates else 64 * target
     most = (int(target.max()) if budget == "candidates" else int(cap.max())) if P else 1  # candidates any point may draw
     # The round: never more than any point can draw (a larger one only draws uncounted candidates),
     # and at most MAX_ROUND (rounds of a base sampler, a = 1, may be cut freely: same result).
-    K = max(1, min(getattr(sampler, "round_size", None) or most, most, MAX_ROUND))
-    map_bytes = sampler.map_bytes_per_point() if hasattr(sampler, "map_bytes_per_point") else 0
+    K = max(1, min(sampler.round_size if adaptive else most, most, MAX_ROUND))
+    map_bytes = sampler.map_bytes_per_point() if adaptive else 0
     if map_bytes > MEMORY_LIMIT:
         raise ValueError(
             f"one point's affinity map needs about {map_bytes / 2**30:.1f} GiB, more than the limit of {MEMORY_LIMIT / 2**30:.0f} GiB: lower the resolution"

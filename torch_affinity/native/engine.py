@@ -30,6 +30,7 @@ from ..samplers.environment import EnvironmentSampler
 from ..samplers.mixture import MixtureSampler
 from ..scene import Scene
 from ..sequences import ROULETTE_STREAM, HaltonSequence, hash32
+from ..validation import MEMORY_LIMIT
 from . import kernels as K
 
 DEFAULT_GROUP = 128
@@ -37,6 +38,9 @@ DEFAULT_GROUP = 128
 
 BUFFER_RAYS = 1 << 20
 """Most rays one round of one group may append (the ray buffer of a thread: about 100 MB)."""
+
+MAP_BYTES_PER_THREAD = 1 << 28
+"""Most bytes of affinity maps one thread holds (its group's maps); groups shrink for big maps."""
 
 HALTON_TABLE = 1 << 16
 """Counters below this read the radical inverses from a table (the values HaltonSequence uses)."""
@@ -252,6 +256,12 @@ def run(
     round_size = max(1, min(round_size, int(limit_np.max() if traced_budget else goal_np.max())))
     group = max(1, min(group, BUFFER_RAYS // round_size))  # a round's rays stay within the buffer
     pixels = int((2 * rule.heights * rule.heights).sum())
+    map_bytes = 32 * pixels  # one point's map: a 32-byte record per cell
+    if map_bytes > MEMORY_LIMIT:
+        raise ValueError(
+            f"one point's affinity map needs about {map_bytes / 2**30:.1f} GiB, more than the limit of {MEMORY_LIMIT / 2**30:.0f} GiB: lower the resolution"
+        )
+    group = max(1, min(group, MAP_BYTES_PER_THREAD // map_bytes))  # a thread's maps stay bounded
     budget = K.TRACED if traced_budget else K.CANDIDATES
 
     if scene is None:
