@@ -40,7 +40,7 @@ import torch
 from ..affinity_map import MIN_AFFINITY, AffinityMap, cleared_map
 from ..envmap import EnvironmentMap, luminance
 from ..sequences import ROULETTE_STREAM, RandomSequence
-from .base import Feedback
+from .base import AcceptanceRule, Feedback
 from .mixture import MixtureSampler
 from .record import DirectionSample
 
@@ -266,7 +266,7 @@ class AffinitySampler:
         self.dims, self.rays_per_candidate = base.dims, 1
         env = environment_of(base)
         if rule == "paper":
-            self.rule = PaperRule(resolution or 16, levels or 5, tol, 1.0 if prior is None else prior, rating or luminance_ratio, env)
+            self.rule: AcceptanceRule = PaperRule(resolution or 16, levels or 5, tol, 1.0 if prior is None else prior, rating or luminance_ratio, env)
         else:
             if levels not in (None, 1):
                 raise ValueError(f"levels applies to the paper rule only: the efficient rule uses one map level, got levels={levels}")
