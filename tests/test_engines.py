@@ -190,7 +190,7 @@ def test_counters_beyond_int32_match_the_reference() -> None:
     """Counters past 2^31 (a point's 2^31-th candidate, or 2^31 candidates in all): the native
     numbers are the torch sequences' numbers (int64 arithmetic throughout, no wrap)."""
     from torch_affinity.native import kernels
-    from torch_affinity.sequences import hash32, hash_uniform, radical_inverse
+    from torch_affinity.sequences import hash32, hash_uniform, radical_inverse, stream_key
 
     counters = torch.tensor([0, 1, 2**31 - 1, 2**31, 2**31 + 12345, 2**40 + 7], dtype=torch.int64)
     table = np.zeros((0, 2))
@@ -200,7 +200,7 @@ def test_counters_beyond_int32_match_the_reference() -> None:
         assert np.array_equal(got, want)
     point = torch.tensor([3])
     want = hash_uniform(5, 8, point, counters, 0).numpy()
-    key = native._key(5, 8, 0)
+    key = stream_key(5, 8, 0)
     h = int(hash32(point ^ key))
     got = np.array([kernels.hash_unit(h, int(c)) for c in counters])
     assert np.array_equal(got, want)

@@ -41,6 +41,11 @@ def _hash_to_unit(point_hash: torch.Tensor, counter: torch.Tensor) -> torch.Tens
     return hash32(point_hash + counter * 0x27D4EB2F).to(torch.float64) * 2.0**-32
 
 
+def stream_key(seed: int, stream: int, dim: int) -> int:
+    """The 32-bit key of one (seed, stream, dimension): point ``p``'s numbers there hash ``p ^ key``."""
+    return int(hash32(torch.as_tensor((seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D) & _MASK32)))
+
+
 def hash_uniform(seed: int, stream: int, point: torch.Tensor, counter: torch.Tensor, dim: int) -> torch.Tensor:
     """Uniform float64 numbers in [0, 1) from hashed indices (broadcast ``point`` x ``counter``).
 
@@ -51,8 +56,7 @@ def hash_uniform(seed: int, stream: int, point: torch.Tensor, counter: torch.Ten
         counter: int64 per-point candidate indices (broadcastable with ``point``).
         dim: the dimension.
     """
-    key = hash32(torch.as_tensor((seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D) & _MASK32))
-    point_hash = hash32(point ^ key)
+    point_hash = hash32(point ^ stream_key(seed, stream, dim))
     return _hash_to_unit(point_hash, counter)
 
 

@@ -29,7 +29,7 @@ from ..samplers.cosine import CosineSampler
 from ..samplers.environment import EnvironmentSampler
 from ..samplers.mixture import MixtureSampler
 from ..scene import Scene
-from ..sequences import ROULETTE_STREAM, HaltonSequence, hash32
+from ..sequences import ROULETTE_STREAM, HaltonSequence, stream_key
 from ..validation import MEMORY_LIMIT
 from . import kernels as K
 
@@ -44,14 +44,6 @@ MAP_BYTES_PER_THREAD = 1 << 28
 
 HALTON_TABLE = 1 << 16
 """Counters below this read the radical inverses from a table (the values HaltonSequence uses)."""
-
-_MASK32 = 0xFFFFFFFF
-
-
-def _key(seed: int, stream: int, dim: int) -> int:
-    """The per-(seed, stream, dimension) key of ``sequences.hash_uniform``."""
-    return int(hash32(torch.tensor((seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D) & _MASK32)))
-
 
 @dataclass
 class _Base:
@@ -244,7 +236,7 @@ def run(
     col_cos, col_sin = np.cos(col_phi), np.sin(col_phi)
     seq_kind = {"halton": K.HALTON, "random": K.RANDOM}[sequence]
     stream = 0 if seq_kind == K.HALTON else 1
-    keys = np.array([_key(seed, stream, 0), _key(seed, stream, 1), _key(seed, ROULETTE_STREAM + 1, 0)], np.int64)
+    keys = np.array([stream_key(seed, stream, 0), stream_key(seed, stream, 1), stream_key(seed, ROULETTE_STREAM + 1, 0)], np.int64)
     most = int(limit_np.max() if traced_budget else goal_np.max())
     halton_table = np.ascontiguousarray(HaltonSequence(2)._points(min(most, HALTON_TABLE)).numpy())
 
