@@ -231,3 +231,17 @@ def test_big_maps_shrink_the_native_groups() -> None:
     nrm = torch.tensor([[0.0, 0.0, 1.0]] * 6)
     make = lambda: ta.AffinitySampler(ta.EnvironmentSampler(env), resolution=1024)  # noqa: E731
     assert_same(ta.gather_irradiance(None, pos, nrm, make(), 8, seed=1), ta.gather_irradiance(None, pos, nrm, make(), 8, seed=1, engine="torch"))
+
+
+def test_kernel_constants_are_the_references() -> None:
+    """The compiled kernels keep their own copies of the reference's constants (Numba's cache would
+    not see a change in another module): they must stay equal."""
+    from torch_affinity.affinity_map import MIN_AFFINITY
+    from torch_affinity.envmap import LUMINANCE_WEIGHTS
+    from torch_affinity.native import kernels
+    from torch_affinity.samplers.environment import INSIDE
+    from torch_affinity.warp import TWO_PI
+
+    assert (kernels.MIN_AFFINITY, kernels.INSIDE, kernels.TWO_PI) == (MIN_AFFINITY, INSIDE, TWO_PI)
+    assert (kernels.LUM_R, kernels.LUM_G, kernels.LUM_B) == LUMINANCE_WEIGHTS
+    assert kernels.MIX_TOP == 1.0 - 2.0**-53  # samplers.mixture._split's clamp

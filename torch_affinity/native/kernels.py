@@ -24,6 +24,8 @@ NO_RULE, PAPER, EFFICIENT = 0, 1, 2
 HALTON, RANDOM = 0, 1
 CANDIDATES, TRACED = 0, 1
 
+# Copies of the reference's constants (a change elsewhere would not invalidate Numba's cache;
+# tests/test_engines.py checks they are equal).
 TWO_PI = 2.0 * math.pi
 INV_PI = 1.0 / math.pi
 INSIDE = 1.0 - 2.0**-32
