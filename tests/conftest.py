@@ -82,8 +82,8 @@ def cli_fails(argv: list[str], capsys: pytest.CaptureFixture, *fragments: str) -
 
 def interrupted_cli(argv: list[str]) -> str:
     """Run ``python -m torch_affinity ARGV`` in a subprocess, send Ctrl-C once it shows output on
-    stderr (a progress bar after 2 s: the work is running), and require exit status 130 with the
-    resume hint and no traceback. Returns stderr."""
+    stderr (a progress bar after 2 s: the work is running), and require that it stops within 60 s
+    with exit status 130, the resume hint and no traceback. Returns stderr."""
     import os
     import signal
     import subprocess
@@ -95,8 +95,9 @@ def interrupted_cli(argv: list[str]) -> str:
         first = proc.stderr.read(1)
         assert first
         proc.send_signal(signal.SIGINT)
-        err = first + proc.stderr.read()
-        assert proc.wait(60) == 130
+        _, rest = proc.communicate(timeout=60)  # raises if the command does not stop in time
+        err = first + rest
+        assert proc.returncode == 130
     finally:
         proc.kill()
     assert "interrupted; rerun the same command to resume" in err and "Traceback" not in err

@@ -190,12 +190,12 @@ def test_ctrl_c_during_gather_exits_130(example: Path, tmp_path: Path) -> None:
 
 
 def test_ctrl_c_stops_every_native_worker(tmp_path: Path) -> None:
-    """Several groups of points on two worker threads: Ctrl-C stops them all at once (no wait for
-    the queued groups), exit 130, nothing written."""
+    """Several groups of points on two worker threads, each group minutes of work: Ctrl-C stops them
+    all at their next round (``interrupted_cli`` waits at most 60 s), exit 130, nothing written."""
     from torch_affinity.cli import main
 
     assert main(["example", str(tmp_path / "demo"), "--points-per-side", "24"]) == 0  # 576 points: 5 groups
     demo, out = tmp_path / "demo", tmp_path / "o.npz"
     interrupted_cli(["gather", "--env", str(demo / "env.exr"), "--mesh", str(demo / "scene.glb"), "--points", str(demo / "points.npz"),
-                     "--sampler", "affinity", "--rays", str(1 << 20), "--threads", "2", "--out", str(out)])
+                     "--sampler", "affinity", "--rays", str(1 << 24), "--threads", "2", "--out", str(out)])
     assert not out.exists()
