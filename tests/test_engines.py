@@ -231,6 +231,15 @@ def test_big_maps_shrink_the_native_groups() -> None:
     nrm = torch.tensor([[0.0, 0.0, 1.0]] * 6)
     make = lambda: ta.AffinitySampler(ta.EnvironmentSampler(env), resolution=1024)  # noqa: E731
     assert_same(ta.gather_irradiance(None, pos, nrm, make(), 8, seed=1), ta.gather_irradiance(None, pos, nrm, make(), 8, seed=1, engine="torch"))
+    pixels = 2 * 1024 * 1024
+    group, round_size = native.work_sizes(128, 10**6, 256, 16, pixels)
+    assert group * pixels * 32 <= native.MAP_BYTES_PER_THREAD and group >= 1 and round_size == 16
+    assert native.work_sizes(128, 10**6, 256, 16, 2 * 32 * 32) == (128, 16)  # the default map keeps the default group
+    assert native.work_sizes(128, 10**6, 256, None, 1) == (128, 128)  # no rule: about 16k rays a round
+    group, round_size = native.work_sizes(128, 10**6, 10**6, 1 << 16, 1)
+    assert group * round_size <= native.BUFFER_RAYS
+    with pytest.raises(ValueError, match="more than the limit"):
+        native.work_sizes(128, 10, 8, 16, (4 << 30) // 32 + 1)
 
 
 def test_kernel_constants_are_the_references() -> None:

@@ -107,6 +107,30 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
     )
 
 
+def work_sizes(group_size: int, points: int, most: int, round_size: int | None, pixels: int) -> tuple[int, int]:
+    """Points per group and candidates per point per round.
+
+    A round draws at most ``most`` candidates (any point's budget or cap) and, without a rule
+    (``round_size`` None: rounds may be cut freely), about 16k rays per group; a group shrinks so
+    that one round's rays fit the ray buffer (:data:`BUFFER_RAYS`) and its maps (``pixels``
+    32-byte cells a point) stay within :data:`MAP_BYTES_PER_THREAD`.
+
+    Raises:
+        ValueError: one point's map alone exceeds the memory limit.
+    """
+    map_bytes = 32 * pixels
+    if map_bytes > MEMORY_LIMIT:
+        raise ValueError(
+            f"one point's affinity map needs about {map_bytes / 2**30:.1f} GiB, more than the limit of {MEMORY_LIMIT / 2**30:.0f} GiB: lower the resolution"
+        )
+    group = max(1, min(int(group_size), points))
+    if round_size is None:
+        round_size = max(64, 16384 // group)
+    round_size = max(1, min(round_size, most))
+    group = max(1, min(group, BUFFER_RAYS // round_size, MAP_BYTES_PER_THREAD // map_bytes))
+    return group, round_size
+
+
 def supports(sampler: DirectionSampler) -> bool:
     """Whether the native loop runs ``sampler``: environment, cosine and their one-sample mixture
     (environment first, one map), bare or under an :class:`AffinitySampler` with either rule and
@@ -240,20 +264,8 @@ def run(
     most = int(limit_np.max() if traced_budget else goal_np.max())
     halton_table = np.ascontiguousarray(HaltonSequence(2)._points(min(most, HALTON_TABLE)).numpy())
 
-    group = max(1, min(int(group_size), P))
-    if rule.kind == K.NO_RULE:
-        round_size = int(min(int(goal_np.max()) if not traced_budget else int(limit_np.max()), max(64, 16384 // group)))
-    else:
-        round_size = rule.round_size
-    round_size = max(1, min(round_size, int(limit_np.max() if traced_budget else goal_np.max())))
-    group = max(1, min(group, BUFFER_RAYS // round_size))  # a round's rays stay within the buffer
     pixels = int((2 * rule.heights * rule.heights).sum())
-    map_bytes = 32 * pixels  # one point's map: a 32-byte record per cell
-    if map_bytes > MEMORY_LIMIT:
-        raise ValueError(
-            f"one point's affinity map needs about {map_bytes / 2**30:.1f} GiB, more than the limit of {MEMORY_LIMIT / 2**30:.0f} GiB: lower the resolution"
-        )
-    group = max(1, min(group, MAP_BYTES_PER_THREAD // map_bytes))  # a thread's maps stay bounded
+    group, round_size = work_sizes(group_size, P, most, rule.round_size, pixels)
     budget = K.TRACED if traced_budget else K.CANDIDATES
 
     if scene is None:
