@@ -18,6 +18,7 @@ import torch
 import trimesh
 
 import torch_affinity as ta
+from conftest import cli_fails
 from torch_affinity import scenes
 from torch_affinity.native import engine as native
 
@@ -206,8 +207,9 @@ def test_counters_beyond_int32_match_the_reference() -> None:
     assert np.array_equal(got, want)
 
 
-def test_cli_engine_option(tmp_path) -> None:
-    """``gather --engine torch`` and the default native engine write the same counts."""
+def test_cli_engine_option(tmp_path, capsys) -> None:
+    """``gather --engine torch`` and the default native engine write the same counts, and the
+    option reaches the gather (the native engine refuses mis-power)."""
     from torch_affinity.cli import main
 
     assert main(["example", str(tmp_path / "demo"), "--points-per-side", "4"]) == 0
@@ -220,6 +222,8 @@ def test_cli_engine_option(tmp_path) -> None:
         assert main(argv) == 0
         outs[engine] = np.load(out)
     assert np.array_equal(outs["native"]["traced"], outs["torch"]["traced"])
+    cli_fails(["gather", "--env", str(demo / "env.exr"), "--points", str(demo / "points.npz"), "--sampler", "mis-power", "--rays", "4",
+               "--engine", "native", "--out", str(tmp_path / "p.npz")], capsys, "native engine cannot run PowerMISSampler")
     np.testing.assert_allclose(outs["native"]["irradiance"], outs["torch"]["irradiance"], rtol=RTOL, atol=0)
 
 
