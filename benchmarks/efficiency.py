@@ -1,7 +1,8 @@
 """Efficiency of the affinity sampler against its base, on scenes the package generates itself.
 
-For each scene, sampler and budget: relative MSE against a high-count reference (mixture
-sampler, independent seed), wall time, traced and candidate counts, the efficiency
+For each scene, sampler and budget: relative MSE against a high-count reference (product and
+cosine mixture, independent random streams; its own variance, estimated from two halves, is
+taken off, so that errors far below the reference's are still measured without bias), wall time, traced and candidate counts, the efficiency
 ``1 / (relMSE x time)`` and the ratio affinity / base at equal time, with a bootstrap confidence
 interval over points; also the ratio at equal traced rays, ``1 / (relMSE x traced)``, and the
 measured cost of a candidate relative to a traced ray.
@@ -22,23 +23,31 @@ import time
 import torch
 
 import torch_affinity as ta
+from torch_affinity.envmap import luminance
 from torch_affinity.metrics import relative_luminance_errors
 from torch_affinity.scenes import BUILTIN_SCENES
 
 
-def samplers(env: ta.EnvironmentMap, candidate_cost: float) -> dict:
-    env_s = ta.EnvironmentSampler(env)
-    mis = ta.MixtureSampler(ta.EnvironmentSampler(env), ta.CosineSampler(env), 0.5)
+def samplers(env: ta.EnvironmentMap, candidate_cost: float, product_fraction: float) -> dict:
+    env_s, cos_s = ta.EnvironmentSampler(env), ta.CosineSampler(env)
+    mis = ta.MixtureSampler(env_s, cos_s, 0.5)
+    product = ta.ProductSampler(env)
+    product_mis = ta.MixtureSampler(product, cos_s, product_fraction)
     return {
         "env": env_s,
         "mis": mis,
         "affinity(env)": ta.AffinitySampler(env_s, candidate_cost=candidate_cost),
         "affinity(mis)": ta.AffinitySampler(mis, candidate_cost=candidate_cost),
         "paper(env)": ta.AffinitySampler(env_s, rule="paper"),
+        "product": product,
+        "product-mis": product_mis,
+        "affinity(product)": ta.AffinitySampler(product, candidate_cost=candidate_cost),
+        "affinity(product-mis)": ta.AffinitySampler(product_mis, candidate_cost=candidate_cost),
     }
 
 
-BASE_OF = {"affinity(env)": "env", "affinity(mis)": "mis", "paper(env)": "env"}
+BASE_OF = {"affinity(env)": "env", "affinity(mis)": "mis", "paper(env)": "env", "affinity(product)": "product", "affinity(product-mis)": "product-mis"}
+"""Each adaptive sampler and its base (ratios at equal time and at equal traced rays)."""
 
 
 def ray_cost(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, base, rays: int = 256) -> float:
@@ -60,9 +69,27 @@ def ray_cost(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, base,
     return best / max(int(keep.sum()), 1)
 
 
-def rel_mse(est: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    """(P,) per-point relative squared error of luminance, regularised for dark points."""
-    return relative_luminance_errors(est, ref)
+def rel_mse(est: torch.Tensor, ref: torch.Tensor, ref_var: torch.Tensor | None = None) -> torch.Tensor:
+    """(P,) per-point relative squared error of luminance, regularised for dark points.
+
+    With ``ref_var`` (P,), an unbiased estimate of the variance of the reference's luminance, that
+    variance is taken off: ``E[(est - ref)^2] = MSE(est) + Var(ref)`` for an independent reference,
+    so the mean stays an unbiased estimate of the relative MSE however precise the estimates are.
+    """
+    err = relative_luminance_errors(est, ref)
+    if ref_var is None:
+        return err
+    r = luminance(ref.to(torch.float64))
+    return err - ref_var / (r * r + 1e-2 * float((r * r).mean()))
+
+
+def reference(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, env: ta.EnvironmentMap, candidates: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A reference (P, 3) and an unbiased estimate (P,) of its luminance variance, from two
+    independent halves (product and cosine mixture, random streams): ``(l1 - l2)^2 / 4``."""
+    sampler = ta.MixtureSampler(ta.ProductSampler(env), ta.CosineSampler(env), 0.5)
+    halves = [ta.gather_irradiance(scene, pos, nrm, sampler, candidates // 2, seed=10_000 + k, sequence="random", progress=False).irradiance for k in (0, 1)]
+    l1, l2 = (luminance(h.to(torch.float64)) for h in halves)
+    return 0.5 * (halves[0] + halves[1]), 0.25 * (l1 - l2) ** 2
 
 
 def bootstrap_ratio(err_a: torch.Tensor, t_a: float, err_b: torch.Tensor, t_b: float, n: int = 2000, seed: int = 0) -> tuple[float, float]:
@@ -80,8 +107,7 @@ def run(args: argparse.Namespace) -> dict:
         built = BUILTIN_SCENES[name](points_per_side=args.points_per_side)
         scene = built.scene()
         pos, nrm = built.positions, built.normals
-        ref_sampler = ta.MixtureSampler(ta.EnvironmentSampler(built.env), ta.CosineSampler(built.env), 0.5)
-        ref = ta.gather_irradiance(scene, pos, nrm, ref_sampler, args.reference, seed=10_000, sequence="random").irradiance
+        ref, ref_var = reference(scene, pos, nrm, built.env, args.reference)
         # Cost of a candidate of the affinity sampler relative to one traced ray: the ray cost is
         # raw pooled Embree on the base's rays (best of 3); the candidate cost is the rest of a gather.
         aff = ta.AffinitySampler(ta.EnvironmentSampler(built.env), candidate_cost=args.candidate_cost)
@@ -94,12 +120,12 @@ def run(args: argparse.Namespace) -> dict:
                  "ns_per_candidate": c_cand * 1e9, "ns_per_ray": c_ray * 1e9, "runs": {}}
         for budget in args.budgets:
             row: dict = {}
-            for label, sampler in samplers(built.env, args.candidate_cost).items():
+            for label, sampler in samplers(built.env, args.candidate_cost, args.product_fraction).items():
                 ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=99, **opts)  # warm-up
                 errs, secs, traced, cands = [], 0.0, 0, 0
                 for seed in range(args.seeds):
                     r = ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=seed, **opts)
-                    errs.append(rel_mse(r.irradiance, ref))
+                    errs.append(rel_mse(r.irradiance, ref, ref_var))
                     secs += r.seconds
                     traced += int(r.traced.sum())
                     cands += int(r.candidates.sum())
@@ -117,6 +143,10 @@ def run(args: argparse.Namespace) -> dict:
                 a["ci95_equal_time"] = bootstrap_ratio(a["err"], a["seconds"], b["err"], b["seconds"])
                 a["efficiency_ratio_equal_traced"] = (b["rel_mse"] * b["traced_per_point"]) / (a["rel_mse"] * a["traced_per_point"])
                 a["ci95_equal_traced"] = bootstrap_ratio(a["err"], a["traced_per_point"], b["err"], b["traced_per_point"])
+            mis = row["mis"]
+            for v in row.values():
+                v["vs_mis_equal_time"] = (mis["rel_mse"] * mis["seconds"]) / (v["rel_mse"] * v["seconds"])
+                v["ci95_vs_mis"] = bootstrap_ratio(v["err"], v["seconds"], mis["err"], mis["seconds"])
             for v in row.values():
                 v["efficiency"] = 1.0 / (v["rel_mse"] * v["seconds"])
                 del v["err"]
@@ -132,16 +162,18 @@ def print_scene(name: str, table: dict) -> None:
         f"{table['ns_per_ray']:.0f} ns a traced ray: ratio {table['candidate_cost_over_ray']:.2f}; "
         f"first call {table['first_call_seconds']:.3f} s; load {os.getloadavg()[0]:.2f})"
     )
-    print(f"{'budget':>6} {'sampler':<14} {'relMSE':>9} {'time s':>7} {'traced':>7} {'cand':>6}  {'eff/base @time [95% CI]':<26} {'@traced [95% CI]':<24}")
+    print(f"{'budget':>6} {'sampler':<21} {'relMSE':>9} {'time s':>7} {'traced':>7} {'cand':>6}  "
+          f"{'/mis @time [95% CI]':<23} {'eff/base @time [95% CI]':<26} {'@traced [95% CI]':<24}")
     for budget, row in table["runs"].items():
         for label, v in row.items():
-            extra = ""
+            lo, hi = v["ci95_vs_mis"]
+            extra = f"{v['vs_mis_equal_time']:6.2f}x [{lo:.2f}, {hi:.2f}]".ljust(24)
             if "efficiency_ratio_equal_time" in v:
                 lo, hi = v["ci95_equal_time"]
                 lo2, hi2 = v["ci95_equal_traced"]
-                extra = (f"{v['efficiency_ratio_equal_time']:5.2f}x [{lo:.2f}, {hi:.2f}]".ljust(26)
+                extra += (f"{v['efficiency_ratio_equal_time']:5.2f}x [{lo:.2f}, {hi:.2f}]".ljust(26)
                          + f" {v['efficiency_ratio_equal_traced']:5.2f}x [{lo2:.2f}, {hi2:.2f}]")
-            print(f"{budget:>6} {label:<14} {v['rel_mse']:9.3g} {v['seconds']:7.3f} {v['traced_per_point']:7.1f} {v['candidates_per_point']:6.0f}  {extra}")
+            print(f"{budget:>6} {label:<21} {v['rel_mse']:9.3g} {v['seconds']:7.3f} {v['traced_per_point']:7.1f} {v['candidates_per_point']:6.0f}  {extra}")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -152,7 +184,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--budgets", nargs="+", type=int, default=[64, 256])
     p.add_argument("--seeds", type=int, default=4)
     p.add_argument("--points-per-side", type=int, default=16)
-    p.add_argument("--reference", type=int, default=16384, help="candidates per point of the reference")
+    p.add_argument("--reference", type=int, default=65536, help="candidates per point of the reference")
+    p.add_argument("--product-fraction", type=float, default=0.7, help="product share of the product-mis mixture (the rest cosine)")
     p.add_argument("--candidate-cost", type=float, default=0.25, help="candidate cost the efficient rule assumes")
     p.add_argument("--engine", choices=["native", "torch"], default=None, help="engine (default: native where it runs)")
     p.add_argument("--threads", type=int, default=None, help="native engine threads (default: the CPU count)")

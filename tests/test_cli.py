@@ -16,7 +16,7 @@ from torch_affinity.cli import main
 from torch_affinity.io.exr import write_exr
 
 OUT_KEYS = {"irradiance", "variance", "traced", "candidates", "seconds"}
-SAMPLERS = ["env", "cosine", "mis", "mis-power"]
+SAMPLERS = ["env", "cosine", "mis", "product", "product-mis", "mis-power"]
 RAYS = 32
 
 
@@ -114,6 +114,11 @@ def test_gather_options(example: Path, tmp_path: Path) -> None:
         "--sequence", "random", "--mis-fraction", "0.3", "--env-up", "y", "--env-rotate", "45", "--threads", "1"]
     assert main(argv) == 0
     check_output(load(out), 16, rays=8)
+    # The product mixture takes the fraction too, alone or as the affinity sampler's base.
+    for sampler, extra in (("product-mis", []), ("affinity", ["--base", "product-mis"])):
+        argv = gather_args(example, out, sampler=sampler, rays=8) + [*extra, "--mis-fraction", "0.8"]
+        assert main(argv) == 0
+        check_output(load(out), 16, rays=8)
 
 
 def test_gather_overwrites_existing_output(example: Path, tmp_path: Path) -> None:

@@ -37,6 +37,11 @@ def samplers(env: ta.EnvironmentMap) -> dict:
         "paper(cosine)": lambda: ta.AffinitySampler(ta.CosineSampler(env), rule="paper", tol=2.0),
         "paper(env)": lambda: ta.AffinitySampler(ta.EnvironmentSampler(env), rule="paper"),
         "paper(mis)": lambda: ta.AffinitySampler(ta.MixtureSampler(env_s, cos_s), rule="paper", tol=4.0, round_size=8),
+        "product": lambda: ta.ProductSampler(env),
+        "product coarse": lambda: ta.ProductSampler(env, bins=4, cells=2),
+        "product+cosine": lambda: ta.MixtureSampler(ta.ProductSampler(env), cos_s, 0.7),
+        "efficient(product)": lambda: ta.AffinitySampler(ta.ProductSampler(env)),
+        "paper(product+cosine)": lambda: ta.AffinitySampler(ta.MixtureSampler(ta.ProductSampler(env, bins=8), cos_s, 0.8), rule="paper"),
     }
 
 

@@ -14,7 +14,7 @@ from conftest import half_plane_occluder, pixel_cosine_integral, up_points
 from torch_affinity.scenes import ground_plane, hot_pixel_map
 from torch_affinity.testing import assert_unbiased, detectable_relative_bias
 
-SAMPLERS = ("env", "cosine", "mis", "mis-power")
+SAMPLERS = ("env", "cosine", "mis", "product", "product-mis", "mis-power")
 
 
 def make_sampler(name: str, env: ta.EnvironmentMap):

@@ -50,6 +50,8 @@ BAD_OPTIONS = [
     (["--rule", "paper", "--floor", "0.5"], ["--floor", "paper rule"]),
     (["--mis-fraction", "0.3"], ["--mis-fraction", "mis"]),
     (["--base", "mis", "--mis-fraction", "1"], ["--mis-fraction"]),
+    (["--base", "product", "--mis-fraction", "0.5"], ["--mis-fraction", "product-mis"]),
+    (["--base", "product-mis", "--mis-fraction", "0"], ["--mis-fraction"]),
     (["--max-candidates", "-1", "--budget", "traced"], ["--max-candidates", "at least 1"]),
     (["--max-candidates", "0", "--budget", "traced"], ["--max-candidates", "at least 1"]),
     (["--max-candidates", "10"], ["--max-candidates", "--budget candidates"]),

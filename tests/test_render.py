@@ -16,7 +16,7 @@ import torch
 import trimesh
 
 from conftest import REPO
-from torch_affinity import CosineSampler, EnvironmentMap, EnvironmentSampler, Scene
+from torch_affinity import AffinitySampler, CosineSampler, EnvironmentMap, EnvironmentSampler, MixtureSampler, ProductSampler, Scene
 from torch_affinity.camera import PinholeCamera, primary_hits
 from torch_affinity.cli import main
 from torch_affinity.io.exr import read_exr, read_exr_header, write_exr
@@ -423,6 +423,16 @@ def test_scene_file_defaults_and_no_meshes(assets: Path) -> None:
     text = text.replace("[camera]", '[[mesh]]\nfile = "lamp.ply"\n[camera]')
     desc = load_scene_file(write_scene(assets, text, "default_albedo.toml"))
     np.testing.assert_array_equal(desc.albedo, [[0.8, 0.8, 0.8]])
+
+
+def test_scene_file_product_bases(assets: Path) -> None:
+    """``product`` and ``product-mis`` are bases like the others; the mixture's map technique is the product."""
+    for base, kind in (("product", ProductSampler), ("product-mis", MixtureSampler)):
+        desc = load_scene_file(write_scene(assets, edit('base = "mis"', f'base = "{base}"'), name=f"{base}.toml"))
+        sampler = desc.sampler.build(desc.env)
+        assert isinstance(sampler, AffinitySampler) and type(sampler.base) is kind
+        if kind is MixtureSampler:
+            assert isinstance(sampler.base.a, ProductSampler) and isinstance(sampler.base.b, CosineSampler)
 
 
 def edit(old: str, new: str) -> str:

@@ -6,7 +6,7 @@ Conventions (world +Z up, lat-long maps with row 0 at +Z) are in docs/design.md
 
 from .envmap import EnvironmentMap, rotation_to_world
 from .gather import GatherResult, gather_irradiance
-from .samplers import AffinitySampler, CosineSampler, DirectionSample, EnvironmentSampler, MixtureSampler, PowerMISSampler
+from .samplers import AffinitySampler, CosineSampler, DirectionSample, EnvironmentSampler, MixtureSampler, PowerMISSampler, ProductSampler
 from .scene import Scene, offset_origins
 from .sequences import HaltonSequence, RandomSequence
 
@@ -22,6 +22,7 @@ __all__ = [
     "HaltonSequence",
     "MixtureSampler",
     "PowerMISSampler",
+    "ProductSampler",
     "RandomSequence",
     "Scene",
     "gather_irradiance",

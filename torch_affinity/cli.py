@@ -20,7 +20,7 @@ from .envmap import EnvironmentMap
 from .gather import gather_irradiance
 from .io.points import load_points
 from .samplers import AffinitySampler
-from .samplers.build import BASE_SAMPLERS, SAMPLERS, make
+from .samplers.build import BASE_SAMPLERS, MIXTURES, SAMPLERS, make
 from .scene import DEFAULT_RAY_EPSILON, Scene
 from .validation import (
     MAX_MAP_LEVELS,
@@ -185,7 +185,8 @@ def _add_gather(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of every random number (default 0)")
     p.add_argument("--out", required=True, help="output .npz (written atomically)")
     p.add_argument("--sequence", choices=("halton", "random"), default="halton", help="direction numbers (default halton)")
-    p.add_argument("--mis-fraction", type=float, default=None, help="probability of the environment technique in 'mis', in (0, 1) (default 0.5)")
+    p.add_argument("--mis-fraction", type=float, default=None,
+                   help="probability of the map technique in 'mis' (environment) and 'product-mis' (product), in (0, 1) (default 0.5)")
     p.add_argument("--env-up", choices=("z", "y"), default="z", help="world axis the map's top row faces (default z)")
     p.add_argument("--env-rotate", type=float, default=0.0, help="rotation of the map about its up axis, degrees")
     p.add_argument("--ray-epsilon", type=float, default=DEFAULT_RAY_EPSILON,
@@ -227,9 +228,9 @@ def _check_gather_options(args: argparse.Namespace) -> None:
                                                 ("floor", "--floor", 0.0, 1.0, True), ("candidate_cost", "--candidate-cost", 0.0, 1e6, False)):
             if getattr(args, dest) is not None:
                 check_float(flag, getattr(args, dest), low, high, low_open=low_open)
-    uses_mis = args.sampler == "mis" or (args.sampler == "affinity" and args.base == "mis")
+    uses_mis = args.sampler in MIXTURES or (args.sampler == "affinity" and args.base in MIXTURES)
     if not uses_mis:
-        _refuse_unused(args, {"mis_fraction": "--mis-fraction"}, "without the mis sampler (--sampler mis, or --base mis)")
+        _refuse_unused(args, {"mis_fraction": "--mis-fraction"}, "without a mixture (--sampler mis or product-mis, or that --base)")
     elif args.mis_fraction is not None:
         check_float("--mis-fraction", args.mis_fraction, 0.0, 1.0, low_open=True, high_open=True)
     _check_output("--out", args.out, ".npz")

@@ -21,15 +21,16 @@ Example (relative paths are relative to the scene file)::
     height = 48               # required; pixels
 
     [sampler]                 # optional; every key has a default
-    name = "affinity"         # env | cosine | mis | mis-power | affinity (default affinity)
-    base = "env"              # base sampler of affinity: env | cosine | mis (default env, or mis
-                              # when a mesh emits)
+    name = "affinity"         # env | cosine | mis | product | product-mis | mis-power | affinity
+                              # (default affinity)
+    base = "env"              # base sampler of affinity: env | cosine | mis | product | product-mis
+                              # (default env, or mis when a mesh emits)
     rule = "efficient"        # acceptance rule of affinity: efficient | paper (default efficient)
     budget = "candidates"     # candidates | traced | predicted (default candidates)
     rays = 64                 # candidates per pixel (default 64)
     seed = 0                  # default 0
 
-Emitting meshes: an environment-only sampler (``env``, or ``affinity`` over ``env``) never
+Emitting meshes: a map-only sampler (``env`` or ``product``, or ``affinity`` over either) never
 draws the directions of an emitting mesh in front of a dark part of the map, so its estimate is
 biased (exactly 0 under a black map). When a mesh emits, the default base is therefore the
 one-sample mixture ``mis``, and rendering with an explicit ``name = "env"`` or ``base = "env"``
@@ -76,8 +77,8 @@ class SamplerSettings:
     """The ``[sampler]`` section.
 
     Attributes:
-        name: ``env``, ``cosine``, ``mis``, ``mis-power`` or ``affinity``.
-        base: base sampler of ``affinity`` (``env``, ``cosine`` or ``mis``).
+        name: ``env``, ``cosine``, ``mis``, ``product``, ``product-mis``, ``mis-power`` or ``affinity``.
+        base: base sampler of ``affinity`` (``env``, ``cosine``, ``mis``, ``product`` or ``product-mis``).
         rule: acceptance rule of ``affinity`` (``efficient`` or ``paper``).
         budget: gather budget (``candidates``, ``traced`` or ``predicted``).
         rays: candidates per pixel (traced rays per pixel for ``traced``/``predicted``).

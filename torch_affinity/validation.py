@@ -303,12 +303,12 @@ def check_mesh_radiance(radiance: object, n_meshes: int) -> np.ndarray:
 def covers_hemisphere(sampler: object) -> bool:
     """Whether ``sampler`` draws every direction of the sphere with positive density.
 
-    An environment sampler only draws directions of the map's non-black pixels, so on a map with
+    An environment (or product) sampler only draws directions of the map's non-black pixels, so on a map with
     black pixels it alone misses the light of emitting meshes in front of them (a biased
     estimate; exactly 0 under a black map). A sampler of an unknown class is trusted to cover
     the sphere.
     """
-    from .samplers import AffinitySampler, CosineSampler, EnvironmentSampler, MixtureSampler, PowerMISSampler
+    from .samplers import AffinitySampler, CosineSampler, EnvironmentSampler, MixtureSampler, PowerMISSampler, ProductSampler
 
     if isinstance(sampler, AffinitySampler):
         return covers_hemisphere(sampler.base)
@@ -316,6 +316,8 @@ def covers_hemisphere(sampler: object) -> bool:
         return True
     if isinstance(sampler, EnvironmentSampler):
         return bool((sampler.pixel_pdf > 0).all())
+    if isinstance(sampler, ProductSampler):  # positive wherever the map and the cosine are
+        return bool((sampler.tables.pixel_ratio > 0).all())
     if isinstance(sampler, MixtureSampler):
         return (sampler.fraction > 0 and covers_hemisphere(sampler.a)) or (sampler.fraction < 1 and covers_hemisphere(sampler.b))
     if isinstance(sampler, PowerMISSampler):
@@ -343,7 +345,8 @@ def check_scene_and_sampler(scene: object, sampler: object) -> None:
     if scene is not None and scene.emissive and not covers_hemisphere(sampler):  # biased: refuse
         raise ValueError(
             "the scene has emitting meshes but the sampler draws only from the environment map, which has black pixels: "
-            "it never draws the emitters in front of them (a biased estimate): use the one-sample mixture (sampler 'mis', or base 'mis' for affinity), "
+            "it never draws the emitters in front of them (a biased estimate): use a one-sample mixture with the cosine sampler "
+            "(sampler 'mis' or 'product-mis', or that base for affinity), "
             "'cosine' or 'mis-power'"
         )
 

@@ -28,6 +28,7 @@ from ..samplers.base import DirectionSampler
 from ..samplers.cosine import CosineSampler
 from ..samplers.environment import EnvironmentSampler
 from ..samplers.mixture import MixtureSampler
+from ..samplers.product import ProductSampler
 from ..scene import Scene
 from ..sequences import ROULETTE_STREAM, HaltonSequence, stream_key
 from ..validation import MEMORY_LIMIT
@@ -50,7 +51,7 @@ class _Base:
     kind: int
     fraction: float
     env: EnvironmentMap
-    sampler: EnvironmentSampler | None  # its tables (None for the cosine sampler: it reads only the map)
+    sampler: EnvironmentSampler | ProductSampler | None  # its tables (None for the cosine sampler: it reads only the map)
 
 
 @dataclass
@@ -66,13 +67,17 @@ class _Rule:
     nested: np.ndarray  # (levels,) bool
 
 
+MAP_SAMPLERS = (EnvironmentSampler, ProductSampler)
+"""The map techniques of the native loop (alone, or mixed with the cosine sampler)."""
+
+
 def _base(sampler) -> _Base | None:
     """The native description of a base sampler, or None when the native loop cannot run it."""
-    if type(sampler) is EnvironmentSampler:
+    if type(sampler) in MAP_SAMPLERS:
         return _Base(K.ENV, 1.0, sampler.env, sampler)
     if type(sampler) is CosineSampler:
         return _Base(K.COSINE, 0.0, sampler.env, None)
-    if type(sampler) is MixtureSampler and type(sampler.a) is EnvironmentSampler and type(sampler.b) is CosineSampler:
+    if type(sampler) is MixtureSampler and type(sampler.a) in MAP_SAMPLERS and type(sampler.b) is CosineSampler:
         if sampler.b.env is not sampler.a.env:
             return None
         return _Base(K.MIXTURE, sampler.fraction, sampler.a.env, sampler.a)
@@ -107,6 +112,20 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
     )
 
 
+def _product_arrays(sampler: ProductSampler | None, normals: torch.Tensor) -> tuple[np.ndarray, ...]:
+    """The product tables as :func:`~torch_affinity.native.kernels.draw_round` takes them, after
+    every point's normal bin (from the sampler itself: the same bins as the torch engine); empty
+    arrays, never read, without a product sampler."""
+    if sampler is None:
+        f, i32, i64 = np.zeros(2), np.zeros(2, np.int32), np.zeros(2, np.int64)
+        return (np.zeros(normals.shape[0], np.int64), np.zeros(9, np.int64), *((f, i32) * 4), i64, i64, f, i64, f)
+    t = sampler.tables
+    tables = (t.coarse_rows, t.coarse_cols, t.fine_rows, t.fine_cols)
+    shape = np.array([t.bins, t.cell_rows, t.cell_cols, t.fine_rows.bins, t.fine_cols.bins, *(x.buckets for x in tables)], np.int64)
+    arrays = [a for x in tables for a in (x.cdf, x.guide)] + [t.row_start, t.col_start, t.bin_total, t.pixel_cell, t.pixel_ratio]
+    return (np.ascontiguousarray(sampler.bin(normals).numpy()), shape, *(np.ascontiguousarray(a.numpy()) for a in arrays))
+
+
 def work_sizes(group_size: int, points: int, most: int, round_size: int | None, pixels: int) -> tuple[int, int]:
     """Points per group and candidates per point per round.
 
@@ -132,8 +151,8 @@ def work_sizes(group_size: int, points: int, most: int, round_size: int | None, 
 
 
 def supports(sampler: DirectionSampler) -> bool:
-    """Whether the native loop runs ``sampler``: environment, cosine and their one-sample mixture
-    (environment first, one map), bare or under an :class:`AffinitySampler` with either rule and
+    """Whether the native loop runs ``sampler``: environment, product, cosine and the one-sample
+    mixtures of either map technique with the cosine sampler (map technique first, one map), bare or under an :class:`AffinitySampler` with either rule and
     the default rating. Other samplers run on the torch engine."""
     base = _base(sampler.base if isinstance(sampler, AffinitySampler) else sampler)
     return base is not None and _rule(sampler, base.env) is not None
@@ -243,7 +262,14 @@ def run(
         return sums
 
     env, H, W = base.env, base.env.height, base.env.width
-    if base.sampler is not None:
+    product = isinstance(base.sampler, ProductSampler)
+    prod = _product_arrays(base.sampler if product else None, normals)
+    if product:  # the environment tables are not read: empty
+        marginal, conditional, pixel_pdf = (np.zeros(2) for _ in range(3))
+        cos_edges = np.ascontiguousarray(base.sampler.cos_edges.numpy())
+        m_guide, c_guide = np.zeros(2, np.int32), np.zeros(2, np.int32)
+        shape = np.array([H, W, 1, 1, 0, 0], np.int64)
+    elif base.sampler is not None:
         dist = base.sampler.distribution
         marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf = (
             np.ascontiguousarray(t.numpy())
@@ -304,6 +330,7 @@ def run(
                 points, active, round_size, budget, goal_np, limit_np, done, sums.traced, normals_np, origins_np,
                 seq_kind, keys, halton_table, base.kind, base.fraction,
                 marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
+                product, *prod,
                 rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
                 ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
             )

@@ -1,14 +1,15 @@
 """The fused per-candidate loops of the native engine, compiled with Numba.
 
 Each function repeats, operation for operation, the arithmetic of the torch reference it names
-(``sequences``, ``samplers.environment``, ``samplers.cosine``, ``samplers.mixture``,
+(``sequences``, ``samplers.environment``, ``samplers.product``, ``samplers.cosine``, ``samplers.mixture``,
 ``samplers.affinity``, ``affinity_map``, ``gather._Moments``), so both engines make the same
 decisions and agree on every estimate up to the order of float64 sums. Everything runs with
 ``nogil=True`` (threads own groups of points end to end) and ``cache=True`` (compiled once per
 machine, loaded from disk by later processes).
 
 Sampler kinds: :data:`ENV`, :data:`COSINE`, :data:`MIXTURE` (environment with probability
-``fraction``, else cosine). Rule kinds: :data:`NO_RULE` (a = 1), :data:`PAPER`, :data:`EFFICIENT`.
+``fraction``, else cosine); with ``product`` set, the product sampler takes the environment
+sampler's place in :data:`ENV` and :data:`MIXTURE`. Rule kinds: :data:`NO_RULE` (a = 1), :data:`PAPER`, :data:`EFFICIENT`.
 Sequence kinds: :data:`HALTON`, :data:`RANDOM`.
 """
 
@@ -118,28 +119,16 @@ SMALL_ANGLE = 0.05
 
 
 @_inline
-def sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, identity, col_cos, col_sin, step):
-    """``samplers.environment._choose_pixels`` and ``_directions`` for one candidate.
+def place_in_pixel(row, col, f0, f1, cos_edges, R, identity, col_cos, col_sin, step):
+    """The end of ``samplers.environment._choose_pixels`` and ``_directions``: the world direction
+    at offsets ``f0`` (cos(theta), already clamped) and ``f1`` (phi) inside pixel (row, col).
 
     The sine and cosine of the in-pixel azimuth come from the column edge's tabulated values and
     Taylor polynomials of the offset ``d < step`` (exact to 1e-17 for ``step <= SMALL_ANGLE``,
     libm for wider pixels): a few ulps from libm's.
-
-    Returns ``(x, y, z, row, col)``: the world direction and the pixel.
     """
-    row = invert_cdf(marginal, m_guide, u0, 0, H, Gm)
-    c0 = marginal[row]
-    c1 = marginal[row + 1]
-    f0 = min(max((u0 - c0) / max(c1 - c0, 1e-300), 0.0), 1.0)
-    if row != H - 1:
-        f0 = min(f0, INSIDE)
     e0 = cos_edges[row]
     cos_t = e0 + f0 * (cos_edges[row + 1] - e0)
-    col = invert_cdf(conditional, c_guide, u1, row, W, Gc)
-    k = row * (W + 1) + col
-    d0 = conditional[k]
-    d1 = conditional[k + 1]
-    f1 = min(max((u1 - d0) / max(d1 - d0, 1e-300), 0.0), INSIDE)
     if step <= SMALL_ANGLE:
         d = f1 * step
         d2 = d * d
@@ -157,11 +146,80 @@ def sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W,
     a = sin_t * cos_p
     b = sin_t * sin_p
     if identity:  # exactly what the rotation gives for R = I (1 * a + 0 * b + 0 * c == a)
-        return a, b, cos_t, row, col
+        return a, b, cos_t
     x = R[0] * a + R[1] * b + R[2] * cos_t
     y = R[3] * a + R[4] * b + R[5] * cos_t
     z = R[6] * a + R[7] * b + R[8] * cos_t
+    return x, y, z
+
+
+@_inline
+def sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, identity, col_cos, col_sin, step):
+    """``samplers.environment._choose_pixels`` and ``_directions`` for one candidate.
+
+    Returns ``(x, y, z, row, col)``: the world direction and the pixel.
+    """
+    row = invert_cdf(marginal, m_guide, u0, 0, H, Gm)
+    c0 = marginal[row]
+    c1 = marginal[row + 1]
+    f0 = min(max((u0 - c0) / max(c1 - c0, 1e-300), 0.0), 1.0)
+    if row != H - 1:
+        f0 = min(f0, INSIDE)
+    col = invert_cdf(conditional, c_guide, u1, row, W, Gc)
+    k = row * (W + 1) + col
+    d0 = conditional[k]
+    d1 = conditional[k + 1]
+    f1 = min(max((u1 - d0) / max(d1 - d0, 1e-300), 0.0), INSIDE)
+    x, y, z = place_in_pixel(row, col, f0, f1, cos_edges, R, identity, col_cos, col_sin, step)
     return x, y, z, row, col
+
+
+@_inline
+def invert_table(cdf, guide, u, row, bins, buckets):
+    """``samplers.product.Table.invert``: the bin, the offset in it and its width."""
+    i = invert_cdf(cdf, guide, u, row, bins, buckets)
+    k = row * (bins + 1) + i
+    c0 = cdf[k]
+    c1 = cdf[k + 1]
+    return i, min(max((u - c0) / max(c1 - c0, 1e-300), 0.0), 1.0), c1 - c0
+
+
+@_inline
+def sample_product(u0, u1, b, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_ratio,
+                   cos_edges, H, W, R, identity, col_cos, col_sin, step):
+    """``samplers.product.ProductSampler.sample`` for one candidate of normal bin ``b``
+    (``ps``: N, Hc, Wc, bh, bw and the guide sizes of the four tables).
+
+    Returns ``(x, y, z, row, col, pdf)``.
+    """
+    Hc, Wc, bh, bw = ps[1], ps[2], ps[3], ps[4]
+    r, f0, p_row = invert_table(cr_cdf, cr_guide, u0, b, Hc, ps[5])
+    q, f1, p_col = invert_table(cc_cdf, cc_guide, u1, b * Hc + r, Wc, ps[6])
+    cell = r * Wc + q
+    i, f0, _ = invert_table(fr_cdf, fr_guide, min(f0, INSIDE), cell, bh, ps[7])
+    j, f1, _ = invert_table(fc_cdf, fc_guide, min(f1, INSIDE), cell * bh + i, bw, ps[8])
+    row = min(row_start[r] + i, H - 1)
+    col = min(col_start[q] + j, W - 1)
+    if row != H - 1:
+        f0 = min(f0, INSIDE)
+    f1 = min(f1, INSIDE)
+    x, y, z = place_in_pixel(row, col, f0, f1, cos_edges, R, identity, col_cos, col_sin, step)
+    pdf = p_row * p_col * pixel_ratio[row * W + col] if bin_total[b] > 0 else 0.0
+    return x, y, z, row, col, pdf
+
+
+@_inline
+def product_pdf(b, pixel, ps, cr_cdf, cc_cdf, bin_total, pixel_cell, pixel_ratio):
+    """``samplers.product._pdf_at``: the product pdf of a direction in ``pixel`` for bin ``b``."""
+    if not bin_total[b] > 0:
+        return 0.0
+    Hc, Wc = ps[1], ps[2]
+    cell = pixel_cell[pixel]
+    r = cell // Wc
+    q = cell - r * Wc
+    k = b * (Hc + 1) + r
+    m = (b * Hc + r) * (Wc + 1) + q
+    return (cr_cdf[k + 1] - cr_cdf[k]) * (cc_cdf[m + 1] - cc_cdf[m]) * pixel_ratio[pixel]
 
 
 @_inline
@@ -242,6 +300,7 @@ def draw_round(
     points, active, K, budget, goal, limit, done, n_traced, normals, origins,
     seq_kind, keys, halton_table, samp_kind, fraction,
     marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
+    product, point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
     rule_kind, current, cells, stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
     ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
 ):
@@ -261,6 +320,11 @@ def draw_round(
             radical inverses in bases 2 and 3 of the counters below n.
         samp_kind, fraction, marginal .. col_sin: the base sampler (its tables, float64/int32;
             col_cos, col_sin: (W,) float64 cos and sin of every column's first phi).
+        product .. pixel_ratio: whether the map technique (:data:`ENV`, or the environment half of
+            :data:`MIXTURE`) is the product sampler instead, and its tables
+            (``samplers.product.ProductTables``; ps: (9,) int64 N, Hc, Wc, bh, bw and the guide
+            sizes of the coarse-row, coarse-column, fine-row and fine-column tables; point_bin:
+            (P,) int64 every point's normal bin).
         rule_kind: the acceptance rule; current: (G,) float64 epoch of each slot's map;
             cells: (G * pixels, 4) float64 map records (epoch, then the channels: ``sum r w``,
             ``sum w``, and the efficient rule's ``sum u_pred^2 w``), one cache line each; a
@@ -303,6 +367,7 @@ def draw_round(
         nx, ny, nz = normals[p, 0], normals[p, 1], normals[p, 2]
         ox, oy, oz = origins[p, 0], origins[p, 1], origins[p, 2]
         start = done[p]
+        b = point_bin[p] if product else 0
         # Per-point numbers: Halton shifts (dims 0, 1) or random-stream point hashes.
         h0 = hash32(p ^ keys[0])
         h1 = hash32(p ^ keys[1])
@@ -354,8 +419,14 @@ def draw_round(
                 u1 = hash_unit(h1, c)
             # Base sample; (er, ec) is the environment pixel of the direction.
             if samp_kind == ENV:
-                x, y, z, er, ec = sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, identity, col_cos, col_sin, step)
-                pdf = pixel_pdf[er * W + ec]
+                if product:
+                    x, y, z, er, ec, pdf = sample_product(
+                        u0, u1, b, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_ratio,
+                        cos_edges, H, W, R, identity, col_cos, col_sin, step,
+                    )
+                else:
+                    x, y, z, er, ec = sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, identity, col_cos, col_sin, step)
+                    pdf = pixel_pdf[er * W + ec]
                 cos = x * nx + y * ny + z * nz
                 bw = cos / pdf if (cos > 0 and pdf > 0) else 0.0
             elif samp_kind == COSINE:
@@ -366,8 +437,14 @@ def draw_round(
                 if u0 < fraction:
                     v0 = u0 / (fraction if fraction > 1e-300 else 1e-300)
                     v0 = clamp(v0, 0.0, MIX_TOP)
-                    x, y, z, er, ec = sample_env(v0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, identity, col_cos, col_sin, step)
-                    pa = pixel_pdf[er * W + ec]
+                    if product:
+                        x, y, z, er, ec, pa = sample_product(
+                            v0, u1, b, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_ratio,
+                            cos_edges, H, W, R, identity, col_cos, col_sin, step,
+                        )
+                    else:
+                        x, y, z, er, ec = sample_env(v0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, identity, col_cos, col_sin, step)
+                        pa = pixel_pdf[er * W + ec]
                     cs = x * nx + y * ny + z * nz
                     pb = (cs if cs > 0.0 else 0.0) * INV_PI
                 else:
@@ -376,7 +453,10 @@ def draw_round(
                     v0 = clamp(v0, 0.0, MIX_TOP)
                     x, y, z, lz = sample_cosine(v0, u1, nx, ny, nz)
                     er, ec = env_pixel(x, y, z, R, H, W)
-                    pa = pixel_pdf[er * W + ec]
+                    if product:
+                        pa = product_pdf(b, er * W + ec, ps, cr_cdf, cc_cdf, bin_total, pixel_cell, pixel_ratio)
+                    else:
+                        pa = pixel_pdf[er * W + ec]
                     pb = (lz if lz > 0.0 else 0.0) * INV_PI
                 pdf = fraction * pa + (1.0 - fraction) * pb
                 bw = cosine_weight(x, y, z, nx, ny, nz, pdf)

@@ -6,6 +6,7 @@ from .build import BASE_SAMPLERS, SAMPLERS, make
 from .cosine import CosineSampler
 from .environment import EnvironmentSampler
 from .mixture import MixtureSampler, PowerMISSampler
+from .product import ProductSampler
 from .record import DirectionSample
 
 __all__ = [
@@ -20,6 +21,7 @@ __all__ = [
     "Feedback",
     "MixtureSampler",
     "PowerMISSampler",
+    "ProductSampler",
     "luminance_ratio",
     "make",
 ]

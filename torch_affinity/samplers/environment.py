@@ -16,6 +16,13 @@ INSIDE = 1.0 - 2.0**-32
 Moves at most 2^-32 of a pixel's probability by less than its width: no measurable bias."""
 
 
+def row_cos_edges(H: int) -> torch.Tensor:
+    """cos(theta) (H + 1,) float64 of the row edges of an H-row map, exactly 1 and -1 at the poles."""
+    edges = torch.cos(torch.arange(H + 1, dtype=torch.float64) * (math.pi / H))
+    edges[0], edges[-1] = 1.0, -1.0
+    return edges
+
+
 def _choose_pixels(
     u: torch.Tensor, dist: Distribution2D, cos_edges: torch.Tensor, pixel_pdf: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -96,8 +103,7 @@ class EnvironmentSampler:
     def __init__(self, env: EnvironmentMap) -> None:
         self.env = env
         H, W = env.height, env.width
-        self.cos_edges = torch.cos(torch.arange(H + 1, dtype=torch.float64) * (math.pi / H))
-        self.cos_edges[0], self.cos_edges[-1] = 1.0, -1.0
+        self.cos_edges = row_cos_edges(H)
         omega_row = (self.cos_edges[:-1] - self.cos_edges[1:]) * (TWO_PI / W)  # (H,)
         lum = luminance(env.radiance.to(torch.float64))  # (H, W)
         self.distribution = Distribution2D.from_mass(lum * omega_row[:, None])  # pixel mass: lum x solid angle
