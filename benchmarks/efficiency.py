@@ -1,8 +1,8 @@
 """Efficiency of the affinity sampler against its base, on scenes the package generates itself.
 
-For each scene, sampler and budget: relative MSE against a high-count reference (product and
-cosine mixture, independent random streams; its own variance, estimated from two halves, is
-taken off, so that errors far below the reference's are still measured without bias), wall time, traced and candidate counts, the efficiency
+For each scene, sampler and budget: relative MSE against a high-count reference (the best of
+three robust samplers in a pilot, independent random streams; its own variance, estimated from
+two halves, is taken off, so that errors below the reference's are still measured without bias), wall time, traced and candidate counts, the efficiency
 ``1 / (relMSE x time)`` and the ratio affinity / base at equal time, with a bootstrap confidence
 interval over points; also the ratio at equal traced rays, ``1 / (relMSE x traced)``, and the
 measured cost of a candidate relative to a traced ray.
@@ -83,13 +83,28 @@ def rel_mse(est: torch.Tensor, ref: torch.Tensor, ref_var: torch.Tensor | None =
     return err - ref_var / (r * r + 1e-2 * float((r * r).mean()))
 
 
-def reference(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, env: ta.EnvironmentMap, candidates: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """A reference (P, 3) and an unbiased estimate (P,) of its luminance variance, from two
-    independent halves (product and cosine mixture, random streams): ``(l1 - l2)^2 / 4``."""
-    sampler = ta.MixtureSampler(ta.ProductSampler(env), ta.CosineSampler(env), 0.5)
-    halves = [ta.gather_irradiance(scene, pos, nrm, sampler, candidates // 2, seed=10_000 + k, sequence="random", progress=False).irradiance for k in (0, 1)]
+def reference(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, env: ta.EnvironmentMap, candidates: int) -> tuple[torch.Tensor, torch.Tensor, str]:
+    """A reference (P, 3), an unbiased estimate (P,) of its luminance variance from two independent
+    halves (``(l1 - l2)^2 / 4``, random streams), and the name of its sampler: of the product, its
+    half-and-half mixture with the cosine sampler and ``mis``, the one with the lowest mean
+    relative variance in a pilot of 1024 candidates (independent seeds)."""
+    cosine = ta.CosineSampler(env)
+    options = {
+        "product": ta.ProductSampler(env),
+        "product-mis": ta.MixtureSampler(ta.ProductSampler(env), cosine, 0.5),
+        "mis": ta.MixtureSampler(ta.EnvironmentSampler(env), cosine, 0.5),
+    }
+
+    def relative_variance(sampler) -> float:
+        r = ta.gather_irradiance(scene, pos, nrm, sampler, 1024, seed=20_000, sequence="random", progress=False)
+        lum = luminance(r.irradiance.to(torch.float64))
+        return float((luminance(r.variance.to(torch.float64)) / (lum * lum + 1e-2 * float((lum * lum).mean()))).mean())
+
+    name = min(options, key=lambda k: relative_variance(options[k]))
+    halves = [ta.gather_irradiance(scene, pos, nrm, options[name], candidates // 2, seed=10_000 + k, sequence="random", progress=False).irradiance
+              for k in (0, 1)]
     l1, l2 = (luminance(h.to(torch.float64)) for h in halves)
-    return 0.5 * (halves[0] + halves[1]), 0.25 * (l1 - l2) ** 2
+    return 0.5 * (halves[0] + halves[1]), 0.25 * (l1 - l2) ** 2, name
 
 
 def bootstrap_ratio(err_a: torch.Tensor, t_a: float, err_b: torch.Tensor, t_b: float, n: int = 2000, seed: int = 0) -> tuple[float, float]:
@@ -107,7 +122,7 @@ def run(args: argparse.Namespace) -> dict:
         built = BUILTIN_SCENES[name](points_per_side=args.points_per_side)
         scene = built.scene()
         pos, nrm = built.positions, built.normals
-        ref, ref_var = reference(scene, pos, nrm, built.env, args.reference)
+        ref, ref_var, ref_name = reference(scene, pos, nrm, built.env, args.reference)
         # Cost of a candidate of the affinity sampler relative to one traced ray: the ray cost is
         # raw pooled Embree on the base's rays (best of 3); the candidate cost is the rest of a gather.
         aff = ta.AffinitySampler(ta.EnvironmentSampler(built.env), candidate_cost=args.candidate_cost)
@@ -116,7 +131,7 @@ def run(args: argparse.Namespace) -> dict:
         first = ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1, **opts).seconds  # warm-up (loads the engine)
         wet = min((ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1, **opts) for _ in range(3)), key=lambda r: r.seconds)
         c_cand = max(wet.seconds - float(wet.traced.sum()) * c_ray, 0.0) / float(wet.candidates.sum())
-        table = {"candidate_cost_over_ray": c_cand / c_ray if c_ray > 0 else float("inf"), "first_call_seconds": first,
+        table = {"reference_sampler": ref_name, "candidate_cost_over_ray": c_cand / c_ray if c_ray > 0 else float("inf"), "first_call_seconds": first,
                  "ns_per_candidate": c_cand * 1e9, "ns_per_ray": c_ray * 1e9, "runs": {}}
         for budget in args.budgets:
             row: dict = {}
@@ -160,7 +175,7 @@ def print_scene(name: str, table: dict) -> None:
     print(
         f"\n== {name}  (affinity sampler: {table['ns_per_candidate']:.0f} ns a candidate besides tracing, "
         f"{table['ns_per_ray']:.0f} ns a traced ray: ratio {table['candidate_cost_over_ray']:.2f}; "
-        f"first call {table['first_call_seconds']:.3f} s; load {os.getloadavg()[0]:.2f})"
+        f"first call {table['first_call_seconds']:.3f} s; reference {table['reference_sampler']}; load {os.getloadavg()[0]:.2f})"
     )
     print(f"{'budget':>6} {'sampler':<21} {'relMSE':>9} {'time s':>7} {'traced':>7} {'cand':>6}  "
           f"{'/mis @time [95% CI]':<23} {'eff/base @time [95% CI]':<26} {'@traced [95% CI]':<24}")

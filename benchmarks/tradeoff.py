@@ -2,11 +2,12 @@
 
 For each built-in scene and sampler, a sweep of candidate budgets; every point of a curve is the
 mean per-point relative squared luminance error (``rel_mse`` of benchmarks/efficiency.py) against
-a high-count reference (MIS mixture, independent seed), averaged over ``--seeds`` runs, at the
-shortest wall time of those runs (each sampler warmed up first; the minimum resists the
-contention of a shared machine). Samplers: ``env``, ``mis`` (one-sample
-mixture 50/50), ``affinity(env)`` (efficient rule), ``paper(env)`` (the paper's rule), and sweeps
-of the paper rule's ``tol`` {0.5, 1, 4} and both rules' map ``resolution`` {8, 16, 32}.
+a high-count reference (``reference`` of benchmarks/efficiency.py: its own variance is taken
+off), averaged over ``--seeds`` runs, at the shortest wall time of those runs (each sampler
+warmed up first; the minimum resists the contention of a shared machine). Samplers: ``env``,
+``mis`` (one-sample mixture 50/50), ``product``, ``product-mis`` (product and cosine, 50/50),
+``affinity(env)`` (efficient rule), ``paper(env)`` (the paper's rule), and sweeps of the paper
+rule's ``tol`` {0.5, 1, 4} and both rules' map ``resolution`` {8, 16, 32} (``--samplers`` picks some).
 
 Peer, measured in the same run: Mitsuba 3 estimating the same irradiance at the same points
 (same triangles, an ``envmap`` emitter built from the same lat-long radiance, rotated so that its
@@ -41,7 +42,7 @@ import torch_affinity as ta
 from torch_affinity.scenes import BUILTIN_SCENES, hot_pixel_map
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from efficiency import rel_mse  # noqa: E402
+from efficiency import reference, rel_mse  # noqa: E402
 
 
 def samplers(env: ta.EnvironmentMap) -> dict:
@@ -49,6 +50,8 @@ def samplers(env: ta.EnvironmentMap) -> dict:
     out = {
         "env": e,
         "mis": ta.MixtureSampler(ta.EnvironmentSampler(env), ta.CosineSampler(env), 0.5),
+        "product": ta.ProductSampler(env),
+        "product-mis": ta.MixtureSampler(ta.ProductSampler(env), ta.CosineSampler(env), 0.5),
         "affinity(env)": ta.AffinitySampler(e),
         "paper(env)": ta.AffinitySampler(e, rule="paper"),
     }
@@ -224,17 +227,17 @@ def run(args) -> dict:
     for name in args.scenes:
         built = BUILTIN_SCENES[name](points_per_side=args.points_per_side)
         scene, pos, nrm = built.scene(), built.positions, built.normals
-        ref_s = ta.MixtureSampler(ta.EnvironmentSampler(built.env), ta.CosineSampler(built.env), 0.5)
-        ref = ta.gather_irradiance(scene, pos, nrm, ref_s, args.reference, seed=10_000, sequence="random").irradiance
+        ref, ref_var, _ = reference(scene, pos, nrm, built.env, args.reference)
         table: dict = {}
-        for label, sampler in samplers(built.env).items():
+        chosen = samplers(built.env)
+        for label, sampler in ((k, v) for k, v in chosen.items() if not args.samplers or k in args.samplers):
             curve = []
             for budget in args.budgets:
                 ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=99)  # warm-up (compilation per shape)
                 errs, secs, traced = [], [], 0
                 for seed in range(args.seeds):
                     r = ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=seed)
-                    errs.append(float(rel_mse(r.irradiance, ref).mean()))
+                    errs.append(float(rel_mse(r.irradiance, ref, ref_var).mean()))
                     secs.append(r.seconds)
                     traced += int(r.traced.sum())
                 curve.append({"budget": budget, "rel_mse": float(np.mean(errs)), "seconds": min(secs), "traced_per_point": traced / args.seeds / len(pos)})
@@ -245,7 +248,7 @@ def run(args) -> dict:
             P = peer["points"]
             curve = []
             for b, runs in peer["runs"].items():
-                errs = [float(rel_mse(torch.tensor(E, dtype=torch.float64), ref[:P]).mean()) for E, _ in runs]
+                errs = [float(rel_mse(torch.tensor(E, dtype=torch.float64), ref[:P], ref_var[:P]).mean()) for E, _ in runs]
                 curve.append({"budget": int(b), "rel_mse": float(np.mean(errs)), "seconds": float(min(s for _, s in runs)), "traced_per_point": float(b)})
             table[f"mitsuba {peer['variant']} MIS" + (f" ({P} points)" if P < len(pos) else "")] = curve
             results.setdefault("mitsuba", {})[name] = {"variant": peer["variant"], "points": P, "hot_pixel_check": peer["hot_pixel_check"]}
@@ -300,7 +303,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--budgets", nargs="+", type=int, default=[16, 32, 64, 128, 256, 512])
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--points-per-side", type=int, default=16)
-    p.add_argument("--reference", type=int, default=16384, help="candidates per point of the reference")
+    p.add_argument("--reference", type=int, default=65536, help="candidates per point of the reference")
+    p.add_argument("--samplers", nargs="+", default=None, help="only these of our samplers (default all)")
     p.add_argument("--json", default="docs/figures/tradeoff.json")
     p.add_argument("--png", default="docs/figures/tradeoff.png")
     p.add_argument("--no-mitsuba", action="store_true", help="skip the Mitsuba 3 peer")

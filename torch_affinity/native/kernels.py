@@ -196,8 +196,12 @@ def sample_product(u0, u1, b, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr
     r, f0, p_row = invert_table(cr_cdf, cr_guide, u0, b, Hc, ps[5])
     q, f1, p_col = invert_table(cc_cdf, cc_guide, u1, b * Hc + r, Wc, ps[6])
     cell = r * Wc + q
-    i, f0, _ = invert_table(fr_cdf, fr_guide, min(f0, INSIDE), cell, bh, ps[7])
-    j, f1, _ = invert_table(fc_cdf, fc_guide, min(f1, INSIDE), cell * bh + i, bw, ps[8])
+    f0 = min(f0, INSIDE)
+    f1 = min(f1, INSIDE)
+    i, j = 0, 0
+    if bh > 1 or bw > 1:  # (one-pixel cells: the CDF [0, 1] returns the offset unchanged)
+        i, f0, _ = invert_table(fr_cdf, fr_guide, f0, cell, bh, ps[7])
+        j, f1, _ = invert_table(fc_cdf, fc_guide, f1, cell * bh + i, bw, ps[8])
     row = min(row_start[r] + i, H - 1)
     col = min(col_start[q] + j, W - 1)
     if row != H - 1:

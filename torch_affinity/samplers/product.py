@@ -3,22 +3,25 @@
 Tables, built once per map and resolution (:func:`product_tables`, cached per map):
 
 - **Normal bins.** Map-frame normals are binned on an octahedral grid of N x N cells
-  (:func:`octahedral_bin`). Bin b has a centre ``c_b`` and an angular radius ``alpha_b``: every
-  normal of the bin lies within ``alpha_b`` of ``c_b``.
+  (:func:`octahedral_bin`). Bin b has a centre ``c_b`` (its decoded middle) and an angular radius
+  ``alpha_b``: every normal of the bin lies within ``alpha_b`` of ``c_b``.
 - **Coarse cells.** The map's pixels are grouped into a lat-long grid of ``Hc x Wc`` blocks
-  (row i of the map is in block row ``i Hc // H``, column j in ``j Wc // W``). Cell c has a centre
-  direction ``d_c`` and an angular radius ``beta_c``, and a mass ``E_c = sum lum_p Omega_p`` over its
-  pixels (luminance times exact solid angle, as for the environment sampler).
-- **Lobes.** ``lobe_bc = cos(max(0, angle(c_b, d_c) - alpha_b - beta_c))`` where that angle is below
-  pi / 2, else 0: an upper bound of ``n . w`` for every normal n of bin b and direction w of
-  cell c (by the triangle inequality on the sphere, ``angle(n, w) >= angle(c_b, d_c) - alpha_b -
-  beta_c``).
+  (row i of the map is in block row ``i Hc // H``, column j in ``j Wc // W``), each a patch
+  ``[t0, t1] x [p0, p1]`` of the sphere with a mass ``E_c = sum lum_p Omega_p`` over its pixels
+  (luminance times exact solid angle, as for the environment sampler).
+- **Lobes.** ``lobe_bc = cos(max(0, g_bc - alpha_b))`` where ``g_bc - alpha_b < pi / 2``, else 0, with
+  ``g_bc`` the smallest angle between ``c_b`` and a direction of cell c
+  (:func:`max_cosine_over_cells`, exact). By the triangle inequality on the sphere,
+  ``angle(n, w) >= g_bc - alpha_b`` for every normal n of the bin and direction w of the cell, so
+  the lobe is an upper bound of ``n . w`` over both.
 
-A direction for a normal of bin b is drawn in two steps: a coarse cell c with probability
-``P_b(c) = E_c lobe_bc / Z_b`` (``Z_b = sum_c E_c lobe_bc``), then a pixel p of c with probability
-``lum_p Omega_p / E_c``, then a point uniform in solid angle inside the pixel (linear in cos(theta)
-and phi, as :class:`~torch_affinity.samplers.EnvironmentSampler`). The solid-angle pdf is exact and
-cheap for any direction and normal:
+A direction for a normal of bin b is drawn hierarchically: a coarse cell c with probability
+``P_b(c) = E_c lobe_bc / Z_b`` (``Z_b = sum_c E_c lobe_bc``; a marginal over coarse rows, then the
+row's conditional), then a pixel p of c with probability ``lum_p Omega_p / E_c`` (the same two
+steps inside the cell), then a point uniform in solid angle inside the pixel (linear in
+cos(theta) and phi, as :class:`~torch_affinity.samplers.EnvironmentSampler`). Each step inverts a
+CDF with the previous remainder, monotone per coordinate, so low-discrepancy points keep their
+structure. The solid-angle pdf is exact and cheap for any direction and normal:
 
     ``pdf(w | n) = P_b(c) lum_p / E_c``,   b the bin of n, p the pixel of w, c the cell of p.
 
@@ -33,15 +36,16 @@ its pdf is 0: weight 0.)
 the unoccluded estimate ``L w`` (luminance) is at most ``Z_b``. For a point with unoccluded irradiance
 ``E`` (luminance) the relative variance of one sample is therefore at most ``Z_b / E - 1``
 (``Var = E[x^2] - E^2 <= Z_b E - E^2``): under a constant map every estimate lies in ``[0, Z_b]``
-and :meth:`ProductSampler.furnace_bound` gives that bound; it falls as the grids are refined.
+and :meth:`ProductSampler.variance_bound` gives that bound; it falls as the grids are refined.
 
-Radii. ``alpha_b`` is the largest angle between ``c_b`` and the bin's four decoded corners. On the
-octahedron, a bin (N even, so no bin crosses an axis) is one or two triangles or a quadrilateral
-on the faces, whose central projection is a convex spherical polygon with the decoded corners
-as vertices; within 90 degrees of ``c_b``, ``c_b . x`` has no interior minimum on a great circle,
-so the polygon's farthest point is a vertex. ``beta_c`` uses the bound
-``cos angle(w, d_c) >= cos(dtheta / 2) - max sin(theta) sin(theta_c) (1 - cos(dphi / 2))`` over the
-cell. Both get a margin of ``RADIUS_MARGIN`` against rounding.
+**Radii.** ``alpha_b`` is the largest angle between ``c_b`` and a set of points of the bin: its
+corners, the points where its edges cross a line on which the octahedral map changes face (the
+axes, the diagonals ``|u| + |v| = 1``) and the points where those lines meet inside it
+(:func:`_bin_vertices`). The map is affine on each face piece of the bin, so every piece is a
+convex polygon on an octahedron face with vertices among those points, and its central
+projection a convex spherical polygon with the decoded points as vertices. Within 90 degrees of
+``c_b`` (checked), ``c_b . x`` has no interior minimum along a great circle, so a piece's farthest
+point from ``c_b`` is a vertex. Radii and angles get a margin of ``RADIUS_MARGIN`` against rounding.
 """
 
 from __future__ import annotations
@@ -61,10 +65,10 @@ from .record import DirectionSample
 RADIUS_MARGIN = 1e-9
 """Radians added to every bin and cell radius: covers the rounding of the radius computations."""
 
-DEFAULT_BINS = 16
+DEFAULT_BINS = 17
 """Octahedral normal bins per side (N x N bins)."""
 
-DEFAULT_CELLS = 32
+DEFAULT_CELLS = 64
 """Coarse rows of the map (columns are twice as many), at most the map's own size."""
 
 
@@ -104,20 +108,52 @@ def octahedral_bin(m: torch.Tensor, bins: int) -> torch.Tensor:
     return row * bins + col
 
 
+FOLDS = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (1.0, 1.0, 1.0), (1.0, 1.0, -1.0), (1.0, -1.0, 1.0), (1.0, -1.0, -1.0))
+"""The lines ``a u + b v = c`` across which the octahedral map changes face (the axes and the
+diagonals ``|u| + |v| = 1``, extended)."""
+
+MEETS = ((0.0, 0.0), (1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
+"""The points where those lines meet inside the square."""
+
+
+def _bin_vertices(u0: torch.Tensor, u1: torch.Tensor, v0: torch.Tensor, v1: torch.Tensor) -> torch.Tensor:
+    """Octahedral points (B, K, 2) float64 of bins ``[u0, u1] x [v0, v1]`` (each (B,)): the corners,
+    where the edges cross a fold line, and the fold lines' meeting points inside, repeating a
+    corner where a point does not exist. Every face piece of a bin is a convex polygon with
+    vertices among them."""
+    B = u0.shape[0]
+    points = [torch.stack((u, v), 1) for u in (u0, u1) for v in (v0, v1)]
+    corner = points[0]
+    for a, b, c in FOLDS:
+        for u_fixed in (u0, u1):  # vertical edges: a u + b v = c at u = u_fixed
+            if b != 0.0:
+                v = (c - a * u_fixed) / b
+                ok = (v >= v0) & (v <= v1)
+                points.append(torch.where(ok[:, None], torch.stack((u_fixed, v), 1), corner))
+        for v_fixed in (v0, v1):  # horizontal edges
+            if a != 0.0:
+                u = (c - b * v_fixed) / a
+                ok = (u >= u0) & (u <= u1)
+                points.append(torch.where(ok[:, None], torch.stack((u, v_fixed), 1), corner))
+    for mu, mv in MEETS:
+        ok = (u0 <= mu) & (mu <= u1) & (v0 <= mv) & (mv <= v1)
+        points.append(torch.where(ok[:, None], torch.tensor([mu, mv], dtype=torch.float64).expand(B, 2), corner))
+    return torch.stack(points, 1)
+
+
 def _bin_cones(bins: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Centres (B, 3) and angular radii (B,) float64 of the octahedral bins (module docstring)."""
     edges = torch.linspace(-1.0, 1.0, bins + 1, dtype=torch.float64)
     row, col = torch.meshgrid(torch.arange(bins), torch.arange(bins), indexing="ij")
     row, col = row.reshape(-1), col.reshape(-1)
-    corners = torch.stack(
-        [octahedral_decode(edges[col + dc], edges[row + dr]) for dr in (0, 1) for dc in (0, 1)], 1
-    )  # (B, 4, 3)
-    centre = corners.sum(1)
-    centre = centre / centre.norm(dim=1, keepdim=True)
-    cos = (corners * centre[:, None, :]).sum(2).clamp(-1.0, 1.0)
+    u0, u1, v0, v1 = edges[col], edges[col + 1], edges[row], edges[row + 1]
+    centre = octahedral_decode(0.5 * (u0 + u1), 0.5 * (v0 + v1))  # (B, 3)
+    uv = _bin_vertices(u0, u1, v0, v1)  # (B, K, 2)
+    vertices = octahedral_decode(uv[..., 0].reshape(-1), uv[..., 1].reshape(-1)).reshape(*uv.shape[:2], 3)
+    cos = (vertices * centre[:, None, :]).sum(2).clamp(-1.0, 1.0)
     radius = torch.acos(cos).amax(1) + RADIUS_MARGIN
     if bool((radius >= 0.5 * math.pi).any()):  # the vertex argument needs every bin within 90 degrees of its centre
-        raise ValueError(f"normal bins too coarse: {bins} x {bins} (use at least 4)")
+        raise ValueError(f"normal bins too coarse: {bins} x {bins}")
     return centre, radius
 
 
@@ -281,13 +317,11 @@ def product_tables(env: EnvironmentMap, bins: int = DEFAULT_BINS, cells: int = D
     once per map and sizes (cached while the map lives).
 
     Raises:
-        ValueError: ``bins`` not an even number in [4, 64], or ``cells`` not in [1, 256].
+        ValueError: ``bins`` not in [4, 64], or ``cells`` not in [1, 256].
     """
     from ..validation import check_int
 
     bins = check_int("product normal bins", bins, 4, 64)
-    if bins % 2:
-        raise ValueError(f"product normal bins must be even (no bin may straddle an octahedral axis), got {bins}")
     cells = check_int("product coarse cells", cells, 1, 256)
     per_map = _cache.setdefault(env, {})
     if (bins, cells) not in per_map:
@@ -315,8 +349,9 @@ class ProductSampler:
 
     Args:
         env: the environment map.
-        bins: octahedral normal bins per side (even, 4 to 64; default 16: 256 bins).
-        cells: coarse rows of the map (columns twice as many, both at most the map's; default 32).
+        bins: octahedral normal bins per side (4 to 64; default 17: 289 bins, odd so that the
+            bin of the +Z normal, the most common one, is centred on it).
+        cells: coarse rows of the map (columns twice as many, both at most the map's; default 64).
 
     Raises:
         ValueError: bad ``bins`` or ``cells``.
