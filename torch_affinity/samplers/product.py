@@ -63,7 +63,7 @@ from .environment import INSIDE, _directions, row_cos_edges
 from .record import DirectionSample
 
 RADIUS_MARGIN = 1e-9
-"""Radians added to every bin and cell radius: covers the rounding of the radius computations."""
+"""Radians added to every bin radius and taken off every bin-to-cell angle: covers their rounding."""
 
 DEFAULT_BINS = 17
 """Octahedral normal bins per side (N x N bins)."""
