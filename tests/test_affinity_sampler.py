@@ -526,11 +526,39 @@ def test_open_sky_rejects_almost_nothing(base: str) -> None:
     assert_sane(r, M)
     assert torch.equal(r.traced, r0.traced)
     torch.testing.assert_close(r.irradiance, r0.irradiance, rtol=1e-12, atol=0)
+    # The efficient rule's points see no dimmed ray in their first round and settle (adapt="auto"):
+    # a = 1 throughout, exactly the base's rays and estimate; adapting to the end rejects a little.
     e = gather_adaptive(scene, bs.positions, bs.normals, AffinitySampler(make_base(base, bs.env)), M, seed=seed)
     assert_sane(e, M)
-    fraction = e.traced.sum().item() / r0.traced.sum().item()
-    assert fraction > 0.9, f"efficient rule traced {fraction:.3f} of the candidates in the support under an open sky"
-    assert_unbiased(e.irradiance[:, 0] - r0.irradiance[:, 0], 0.0, z_max=4.0, what="open sky, efficient vs base")
+    assert torch.equal(e.traced, r0.traced)
+    torch.testing.assert_close(e.irradiance, r0.irradiance, rtol=1e-12, atol=0)
+    always = gather_adaptive(scene, bs.positions, bs.normals, AffinitySampler(make_base(base, bs.env), adapt="always"), M, seed=seed)
+    assert_sane(always, M)
+    fraction = always.traced.sum().item() / r0.traced.sum().item()
+    assert 0.9 < fraction, f"efficient rule traced {fraction:.3f} of the candidates in the support under an open sky"
+    assert_unbiased(always.irradiance[:, 0] - r0.irradiance[:, 0], 0.0, z_max=4.0, what="open sky, efficient vs base")
+
+
+@pytest.mark.parametrize("engine", ["native", "torch"])
+def test_settling_is_per_point_and_keeps_adapting_where_occluded(engine: str) -> None:
+    """Points above a half-plane occluder (half their sky dimmed) keep adapting and reject; points
+    beside it, under an open sky, settle and trace every candidate in the support, in the same gather.
+    Settled or not, every estimate is unbiased (z against the exact answers)."""
+    c = case("half_plane")
+    P, M, seed = 256, 256, seed_of("settle", engine)
+    pos, nrm = up_points(P)
+    pos[P // 2:, 2] += 2.0  # above the half-plane (at height 1): nothing occludes them
+    r = gather_adaptive(c.scene, pos, nrm, AffinitySampler(ta.EnvironmentSampler(c.env), **EFFICIENT), M, seed=seed, engine=engine)
+    base = gather_adaptive(c.scene, pos, nrm, ta.EnvironmentSampler(c.env), M, seed=seed, engine=engine)
+    assert_sane(r, M)
+    free = slice(P // 2, P)
+    assert torch.equal(r.traced[free], base.traced[free])  # settled: the base's rays
+    torch.testing.assert_close(r.irradiance[free], base.irradiance[free], rtol=1e-12, atol=0)
+    shaded = slice(0, P // 2)
+    assert r.traced[shaded].sum() < MAX_TRACED_FRACTION["efficient"] * base.traced[shaded].sum()  # still adapting: real rejection
+    exact = torch.full((P,), math.pi, dtype=torch.float64)
+    exact[shaded] = c.reference
+    assert_unbiased(r.irradiance[:, 0] - exact, 0.0, z_max=4.0, what=f"settle, {engine}")
 
 
 @pytest.mark.parametrize("base", ["env", "mixture"])

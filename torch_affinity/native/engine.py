@@ -58,7 +58,7 @@ class _Base:
 class _Rule:
     kind: int
     round_size: int | None
-    params: np.ndarray  # (4,) prior, tol, floor, cost
+    params: np.ndarray  # (5,) prior, tol, floor, cost, settle_after (negative: never)
     heights: np.ndarray  # (levels,) int64
     offsets: np.ndarray  # (levels,) int64
     a_min: np.ndarray  # (levels,) float64
@@ -89,7 +89,7 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
     shape = (env.height, env.width)
     if not isinstance(sampler, AffinitySampler):
         heights = [1]
-        kind, round_size, params, a_min = K.NO_RULE, None, np.zeros(4), [1.0]
+        kind, round_size, params, a_min = K.NO_RULE, None, np.array([0.0, 0.0, 0.0, 0.0, -1.0]), [1.0]
     else:
         rule = sampler.rule
         if rule.env is not env:
@@ -98,10 +98,11 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
         if type(rule) is PaperRule and rule.rating is luminance_ratio:
             heights = level_heights(rule.height, rule.levels)
             a_min = [1.0 if rule.tol * h * h <= 1.0 else 1.0 / (rule.tol * h * h) for h in heights]
-            kind, params = K.PAPER, np.array([rule.prior, rule.tol, 0.0, 0.0])
+            kind, params = K.PAPER, np.array([rule.prior, rule.tol, 0.0, 0.0, -1.0])
         elif type(rule) is EfficiencyRule:
             heights, a_min = [rule.height], [1.0]
-            kind, params = K.EFFICIENT, np.array([rule.prior, 0.0, rule.floor, rule.cost])
+            settle = -1.0 if rule.settle_after is None else float(rule.settle_after)
+            kind, params = K.EFFICIENT, np.array([rule.prior, 0.0, rule.floor, rule.cost, settle])
         else:
             return None
     offsets = np.cumsum([0] + [2 * h * h for h in heights[:-1]])
@@ -144,10 +145,16 @@ def work_sizes(group_size: int, points: int, most: int, round_size: int | None, 
         )
     group = max(1, min(int(group_size), points))
     if round_size is None:
-        round_size = max(64, 16384 // group)
+        round_size = free_round(group, most)
     round_size = max(1, min(round_size, most))
     group = max(1, min(group, BUFFER_RAYS // round_size, MAP_BYTES_PER_THREAD // map_bytes))
     return group, round_size
+
+
+def free_round(group: int, most: int) -> int:
+    """Candidates per point per round for a group whose points all run as the base sampler
+    (no rule, or every point settled): about 16k rays a round, within the ray buffer."""
+    return max(1, min(max(64, 16384 // group), most, BUFFER_RAYS // group))
 
 
 def supports(sampler: DirectionSampler) -> bool:
@@ -183,7 +190,7 @@ class _Workspace:
         self.current = np.zeros(group, np.float64)
         self.cells = np.zeros((group * pixels, 4), np.float64)
         self.cells[:, 0] = -1.0
-        self.stats = np.zeros((group, 5), np.float64)
+        self.stats = np.zeros((group, 7), np.float64)
         self.ray_slot = np.empty(rays, np.int64)
         self.ray_o = np.empty((rays, 3), np.float32)
         self.ray_d = np.empty((rays, 3), np.float32)
@@ -197,6 +204,7 @@ class _Workspace:
         self.counted = np.zeros(group, np.int64)
         self.first_ray = np.zeros(group, np.int64)
         self.traced_here = np.zeros(group, np.int64)
+        self.check = np.zeros(group, np.int64)
 
 
 @dataclass
@@ -292,6 +300,8 @@ def run(
 
     pixels = int((2 * rule.heights * rule.heights).sum())
     group, round_size = work_sizes(group_size, P, most, rule.round_size, pixels)
+    # Rounds of a group whose points have all settled (the efficient rule): the base's.
+    settled_round = max(round_size, free_round(group, most)) if rule.params[4] >= 0 else round_size
     budget = K.TRACED if traced_budget else K.CANDIDATES
 
     if scene is None:
@@ -307,12 +317,12 @@ def run(
 
     local = threading.local()
     lock = threading.Lock()
-    no_hit = np.full(group * round_size, -1, np.int32)
+    no_hit = np.full(group * settled_round, -1, np.int32)
 
     def run_group(g0: int) -> int:
         ws = getattr(local, "ws", None)
         if ws is None:
-            ws = local.ws = _Workspace(group, pixels, group * round_size)
+            ws = local.ws = _Workspace(group, pixels, group * settled_round)
         points = np.arange(g0, min(P, g0 + group), dtype=np.int64)
         G = len(points)
         current = ws.current[:G]
@@ -322,12 +332,13 @@ def run(
         active = np.ones(G, np.bool_)
         still = G
         clock = [0.0, 0.0, 0.0]
+        k = round_size
         while still:
             if stop.is_set():  # another group failed, or the caller was interrupted
                 return 0
             t0 = time.perf_counter()
             n = K.draw_round(
-                points, active, round_size, budget, goal_np, limit_np, done, sums.traced, normals_np, origins_np,
+                points, active, k, budget, goal_np, limit_np, done, sums.traced, normals_np, origins_np,
                 seq_kind, keys, halton_table, base.kind, base.fraction,
                 marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
                 product, *prod,
@@ -343,10 +354,13 @@ def run(
                 points, active, budget, goal_np, limit_np, n, hit, emissive, face_radiance,
                 ws.ray_slot, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
                 sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, done,
-                rule.kind, current, ws.cells, stats, rule.heights, rule.offsets, rule.row_terms, rule.col_cells, rule.nested, R, ws.traced_here,
+                rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.row_terms, rule.col_cells, rule.nested, R,
+                ws.traced_here, ws.check,
             )
             if still < 0:
                 raise ValueError("ratings must be finite and non-negative")
+            if k < settled_round and bool(stats[active, K.SETTLED].all()):  # a = 1 from now on: the base's rounds
+                k = settled_round
             t3 = time.perf_counter()
             if progress is not None:
                 progress(n if traced_budget else int(ws.counted[:G].sum()))

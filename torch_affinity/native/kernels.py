@@ -22,6 +22,7 @@ from numba import njit
 
 ENV, COSINE, MIXTURE = 0, 1, 2
 NO_RULE, PAPER, EFFICIENT = 0, 1, 2
+DIMMED, SETTLED = 5, 6  # columns of the efficient rule's per-point stats
 HALTON, RANDOM = 0, 1
 CANDIDATES, TRACED = 0, 1
 
@@ -32,6 +33,7 @@ INV_PI = 1.0 / math.pi
 INSIDE = 1.0 - 2.0**-32
 MIX_TOP = 1.0 - 2.0**-53
 MIN_AFFINITY = 1e-6
+ALL_OF = 1.0 - 1e-9
 LUM_R, LUM_G, LUM_B = 0.2126, 0.7152, 0.0722
 MASK32 = 0xFFFFFFFF
 
@@ -295,6 +297,42 @@ def map_pixel(slot, level, env_row, env_col, theta, phi, pixels_per_slot, height
 
 
 @_inline
+def efficient_terms(stats, g, cost, prior):
+    """``EfficiencyRule.accept``'s per-point terms from the point's sums: ``(scale, prior M2,
+    1 / sum u_pred^2 / a)``; scale 0 means a = 1 everywhere."""
+    scale = 0.0
+    n = stats[g, 0]
+    n1 = n if n > 1.0 else 1.0
+    m2 = stats[g, 2] / n1
+    mean = stats[g, 1] / n1
+    var = m2 - mean * mean
+    if m2 <= 0 and n > 0:
+        m2 = 1.0
+        var = 1.0
+    if var > 0:
+        scale = math.sqrt(cost / (var if var > 1e-300 else 1e-300))
+    mp = stats[g, 3]
+    return scale, prior * m2, 1.0 / (mp if mp > 1e-300 else 1e-300)
+
+
+@_inline
+def efficient_acceptance(cells, q, epoch, scale, prior_m2, inv_pred, prior, floor_):
+    """``samplers.affinity._efficient_acceptance`` of map record ``q`` (``scale > 0``)."""
+    s2 = 0.0
+    t = 0.0
+    share = 0.0
+    if cells[q, 0] == epoch:
+        s2 = cells[q, 1]
+        t = cells[q, 2]
+        share = cells[q, 3] * inv_pred
+    a = scale * math.sqrt((s2 + prior_m2) / (t + prior))
+    sh2 = share * share
+    if sh2 > a:
+        a = sh2
+    return clamp(a, floor_, 1.0)
+
+
+@_inline
 def luminance(r, g, b):
     return r * LUM_R + g * LUM_G + b * LUM_B
 
@@ -332,9 +370,11 @@ def draw_round(
         rule_kind: the acceptance rule; current: (G,) float64 epoch of each slot's map;
             cells: (G * pixels, 4) float64 map records (epoch, then the channels: ``sum r w``,
             ``sum w``, and the efficient rule's ``sum u_pred^2 w``), one cache line each; a
-            record whose epoch is not its slot's is empty; stats: (G, 5) float64 per-slot
-            sums of the efficient rule (candidates, u / a, u^2 / a, u_pred^2 / a, 1 / a); rule_f: (4,)
-            float64 (prior, tol, floor, cost); heights, offsets, a_min: (levels,) the pyramid
+            record whose epoch is not its slot's is empty; stats: (G, 7) float64 per-slot
+            sums of the efficient rule (candidates, u / a, u^2 / a, u_pred^2 / a, 1 / a), then its
+            count of dimmed rays and whether it is settled (``samplers.affinity.EfficiencyRule``);
+            rule_f: (5,) float64 (prior, tol, floor, cost, candidates after which a point that has
+            seen no dimmed ray settles; negative: never); heights, offsets, a_min: (levels,) the pyramid
             (one level for the efficient rule); row_terms, col_cells: (levels, H) and
             (levels, W) int64: ``offset + cell row * 2h`` of every environment row and the cell
             column of every column (``affinity_map.cell_tables``), nested:
@@ -383,23 +423,13 @@ def draw_round(
         prior_m2 = 0.0
         inv_pred = 0.0
         if rule_kind == EFFICIENT:
-            n = stats[g, 0]
-            n1 = n if n > 1.0 else 1.0
-            m2 = stats[g, 2] / n1
-            mean = stats[g, 1] / n1
-            var = m2 - mean * mean
-            if m2 <= 0 and n > 0:
-                m2 = 1.0
-                var = 1.0
-            if var > 0:
-                scale = math.sqrt(cost / (var if var > 1e-300 else 1e-300))
-            prior_m2 = prior * m2
-            mp = stats[g, 3]
-            inv_pred = 1.0 / (mp if mp > 1e-300 else 1e-300)
+            scale, prior_m2, inv_pred = efficient_terms(stats, g, cost, prior)
             # Every cell's weight sum t is at most the point's total (positive terms, monotone
             # rounding) and its s2 at least 0, so a >= scale sqrt(prior_m2 / (total + prior)):
             # when that is >= 1 every acceptance of the round is exactly 1 (no map lookup needed).
             if scale > 0 and scale * math.sqrt(prior_m2 / (stats[g, 4] + prior)) >= 1.0:
+                scale = 0.0
+            if stats[g, SETTLED] > 0:  # settled: it no longer adapts (a = 1)
                 scale = 0.0
         if budget == CANDIDATES:
             remaining = goal[p] - start
@@ -479,18 +509,7 @@ def draw_round(
                         q = map_pixel(g, 0, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
                     else:
                         q = g * pixels_per_slot + row_terms[0, er] + col_cells[0, ec]
-                    s2 = 0.0
-                    t = 0.0
-                    share = 0.0
-                    if cells[q, 0] == current[g]:
-                        s2 = cells[q, 1]
-                        t = cells[q, 2]
-                        share = cells[q, 3] * inv_pred
-                    a = scale * math.sqrt((s2 + prior_m2) / (t + prior))
-                    sh2 = share * share
-                    if sh2 > a:
-                        a = sh2
-                    a = clamp(a, floor_, 1.0)
+                    a = efficient_acceptance(cells, q, current[g], scale, prior_m2, inv_pred, prior, floor_)
             elif rule_kind == PAPER:
                 for level in range(levels):
                     if fine_levels:
@@ -546,7 +565,7 @@ def update_round(
     points, active, budget, goal, limit, n_rays, hit, emissive, face_radiance,
     ray_slot, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
     count, shift, sum1, sum2, n_traced, done,
-    rule_kind, current, cells, stats, heights, offsets, row_terms, col_cells, nested, R, traced_buffer,
+    rule_kind, current, cells, stats, rule_f, heights, offsets, row_terms, col_cells, nested, R, traced_buffer, check,
 ):
     """Fold one round's trace into the moments, the traced counts and the rule's state.
 
@@ -559,13 +578,14 @@ def update_round(
         count, shift, sum1, sum2: (P,) int64 and (P, 3) float64 moments (``gather._Moments``).
         n_traced, done: (P,) int64 totals, advanced here.
         rule_kind .. nested: the rule's state, as in :func:`draw_round`; R: (9,) float64
-            the map-to-world rotation; traced_buffer: (G,) int64 scratch.
+            the map-to-world rotation; traced_buffer, check: (G,) int64 scratch.
 
     Returns:
         The slots still active, or -1 when a rating is negative or not finite.
     """
     G = points.shape[0]
     levels = heights.shape[0]
+    settle_after = rule_f[4]
     fine_levels = False
     for level in range(levels):
         fine_levels = fine_levels or not nested[level]
@@ -649,6 +669,10 @@ def update_round(
                 cells[q, 1] += rating * inv_a
                 cells[q, 2] += inv_a
         else:
+            if stats[g, SETTLED] > 0:
+                continue
+            if got < want:
+                stats[g, DIMMED] += 1.0
             bw = ray_bw[r]
             u = got * bw
             u_pred = want * bw
@@ -686,6 +710,27 @@ def update_round(
         n_traced[p] += traced_here[g]
         if rule_kind == EFFICIENT:
             stats[g, 0] += c
+            check[g] = 0
+            if settle_after >= 0 and stats[g, SETTLED] == 0 and stats[g, 0] >= settle_after and stats[g, 0] - c < settle_after:
+                check[g] = 1
+    if rule_kind == EFFICIENT and settle_after >= 0:
+        # The settle check, once, at the round in which a point reaches ``settle_after``
+        # candidates: it settles if no ray was dimmed, or if every ray of the round fell in a cell
+        # holding all of the point's predicted second moment (its acceptance is 1 whatever the
+        # cell returns: a one-pixel sun); ``EfficiencyRule.count``.
+        for r in range(n_rays):
+            g = ray_slot[r]
+            if check[g] != 1 or stats[g, DIMMED] == 0:
+                continue
+            theta, phi = 0.0, 0.0
+            if fine_levels:
+                theta, phi = map_angles(ray_wi[r, 0], ray_wi[r, 1], ray_wi[r, 2], R)
+            q = map_pixel(g, 0, ray_er[r], ray_ec[r], theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
+            if not cells[q, 3] >= ALL_OF * stats[g, 3]:
+                check[g] = 2  # light elsewhere: keep adapting
+        for g in range(G):
+            if check[g] == 1:
+                stats[g, SETTLED] = 1.0
     still = 0
     for g in range(G):
         p = points[g]

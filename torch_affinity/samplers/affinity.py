@@ -46,6 +46,14 @@ from .record import DirectionSample
 
 Rating = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
+ALL_OF = 1.0 - 1e-9
+"""A cell whose ``sum u_pred^2 / a`` is at least this share of the point's holds all of it (the same
+sums, accumulated in another order)."""
+
+SETTLE_CANDIDATES = 16
+"""Fewest candidates after which a point that has seen no dimmed ray settles (``adapt="auto"``):
+a direction set occluded half the time goes unseen by 16 rays with probability 2^-16."""
+
 
 def luminance_ratio(L: torch.Tensor, Le: torch.Tensor) -> torch.Tensor:
     """Default rating: ``lum(L) / lum(Le)`` of returned ``L`` (N, 3) over predicted ``Le`` (N, 3).
@@ -140,7 +148,9 @@ def _efficient_acceptance(
 class EfficiencyRule:
     """Variance x cost optimal acceptance per cell, with a pseudo-ray prior (module docstring)."""
 
-    def __init__(self, height: int, floor: float, candidate_cost: float, prior: float, env: EnvironmentMap | None = None) -> None:
+    def __init__(
+        self, height: int, floor: float, candidate_cost: float, prior: float, env: EnvironmentMap | None = None, settle_after: int | None = None,
+    ) -> None:
         from ..validation import check_float
 
         floor = check_float("floor", floor, 0.0, 1.0, low_open=True)
@@ -149,6 +159,7 @@ class EfficiencyRule:
         self.height, self.floor, self.prior = height, float(floor), float(prior)
         self.cost = 1.0 + float(candidate_cost)  # of a traced candidate, in rays
         self.env = env
+        self.settle_after = settle_after  # None: never settle
         self.map: AffinityMap | None = None  # per cell: sum u^2 / a, sum 1 / a, sum u_pred^2 / a
 
     def start(self, n_slots: int) -> None:
@@ -159,6 +170,9 @@ class EfficiencyRule:
         self.e_sum = torch.zeros(n_slots, dtype=torch.float64)
         self.m2_sum = torch.zeros(n_slots, dtype=torch.float64)
         self.n = torch.zeros(n_slots, dtype=torch.float64)
+        self.dimmed = torch.zeros(n_slots, dtype=torch.float64)  # traced rays that returned less than predicted
+        self.settled = torch.zeros(n_slots, dtype=torch.bool)
+        self._round = (torch.zeros(0, dtype=torch.int64), torch.zeros(1, 0, dtype=torch.int64))  # this round's learning rays: slots, cells
 
     def pixels(self, slots: torch.Tensor, rec: DirectionSample) -> torch.Tensor:
         """Map cells (1, N) int64 of candidates ``rec`` of points ``slots`` (N,)."""
@@ -174,7 +188,7 @@ class EfficiencyRule:
         dark = (m2 <= 0) & (self.n > 0)
         m2 = torch.where(dark, 1.0, m2)
         var = torch.where(dark, 1.0, var)
-        scale = torch.where(var > 0, (self.cost / var.clamp_min(1e-300)).sqrt(), torch.zeros_like(var))
+        scale = torch.where((var > 0) & ~self.settled, (self.cost / var.clamp_min(1e-300)).sqrt(), torch.zeros_like(var))
         m = self.map
         return _efficient_acceptance(
             pixels[0], slots, m.epoch, m.current, m.sum_rw, m.sum_w,
@@ -184,17 +198,39 @@ class EfficiencyRule:
 
     def observe(self, feedback: Feedback) -> None:
         """Add the traced rays' unweighted luminance values ``u``, ``u_pred`` (``f / p``, returned
-        and unoccluded) to their cells and to the point's sums, weighted by ``1 / a``."""
-        slots, a, u, u_pred = feedback.slots, feedback.a, feedback.u, feedback.u_pred
+        and unoccluded) to their cells and to the point's sums, weighted by ``1 / a``, and count
+        the rays that returned less than predicted (dimmed); settled points learn nothing more."""
+        learning = ~self.settled[feedback.slots]
+        slots, a, u, u_pred = feedback.slots[learning], feedback.a[learning], feedback.u[learning], feedback.u_pred[learning]
+        returned, predicted = feedback.L[learning], feedback.Le[learning]
+        dimmed = luminance(returned.to(torch.float64)) < luminance(predicted.to(torch.float64))
+        self.dimmed.index_add_(0, slots, dimmed.to(torch.float64))
+        self._round = (slots, feedback.pixels[:, learning])
         w = 1.0 / a
-        self.map.update(slots, None, u * u, w, feedback.pixels, extra=(u_pred * u_pred * w)[None])
+        self.map.update(slots, None, u * u, w, feedback.pixels[:, learning], extra=(u_pred * u_pred * w)[None])
         self.e_sum.index_add_(0, slots, u / a)
         self.m2_sum.index_add_(0, slots, u * u / a)
         self.m2_predicted.index_add_(0, slots, u_pred * u_pred / a)
 
     def count(self, slots: torch.Tensor, candidates: torch.Tensor) -> None:
-        """Add the round's counted candidates (A,) of points ``slots`` (A,)."""
+        """Add the round's counted candidates (A,) of points ``slots`` (A,), and settle the points
+        that reach ``settle_after`` candidates without a dimmed ray, or whose map then accepts
+        (a = 1) every cell of the round's rays: a = 1 for them from then on."""
+        before = self.n[slots].clone()
         self.n[slots] += candidates.to(torch.float64)
+        round_slots, round_pixels = self._round
+        self._round = (round_slots[:0], round_pixels[:, :0])
+        if self.settle_after is None:
+            return
+        # The settle check, once, in the round a point reaches settle_after candidates: it settles
+        # if no ray has been dimmed, or if every ray of the round fell in a cell holding all of
+        # the point's predicted second moment (acceptance 1 whatever it returns: a one-pixel sun).
+        check = torch.zeros_like(self.settled)
+        check[slots] = ~self.settled[slots] & (self.n[slots] >= self.settle_after) & (before < self.settle_after)
+        test = check[round_slots] & (self.dimmed[round_slots] > 0)
+        whole = self.map.extra[0][round_pixels[0, test]] >= ALL_OF * self.m2_predicted[round_slots[test]]
+        check[round_slots[test][~whole]] = False
+        self.settled |= check
 
 
 def environment_of(base) -> EnvironmentMap | None:
@@ -227,6 +263,12 @@ class AffinitySampler:
             :func:`luminance_ratio`.
         floor: lowest acceptance of the ``"efficient"`` rule.
         candidate_cost: cost of a candidate relative to a traced ray (``"efficient"`` only).
+        adapt: ``"auto"`` (default): with the ``"efficient"`` rule, a point none of whose rays
+            returned less than the base predicted (nothing occluded them) in its first rounds (at
+            least :data:`SETTLE_CANDIDATES` candidates) *settles*: it keeps a = 1 for the rest of its candidates and pays no map cost, and a
+            group of points that have all settled runs in the base sampler's rounds. The decision
+            depends on earlier rounds only, so the estimate stays unbiased. ``"always"``: every
+            point adapts to the end (the ``"paper"`` rule always does).
 
     Raises:
         ValueError: unknown rule or out-of-range parameters.
@@ -244,6 +286,7 @@ class AffinitySampler:
         rating: Rating | None = None,
         floor: float = 0.1,
         candidate_cost: float = 0.25,
+        adapt: str = "auto",
     ) -> None:
         from ..validation import MAX_MAP_LEVELS, MAX_MAP_RESOLUTION, MAX_ROUND, check_choice, check_float, check_int
 
@@ -252,6 +295,7 @@ class AffinitySampler:
         if getattr(base, "rays_per_candidate", 1) != 1:
             raise ValueError("the affinity sampler needs a base sampler with one ray per candidate (not mis-power)")
         rule = check_choice("rule", rule, ("efficient", "paper"))
+        adapt = check_choice("adapt", adapt, ("auto", "always"))
         round_size = check_int("round_size", round_size, 1, MAX_ROUND)
         if resolution is not None:
             resolution = check_int("resolution", resolution, 1, MAX_MAP_RESOLUTION)
@@ -262,7 +306,7 @@ class AffinitySampler:
         candidate_cost = check_float("candidate_cost", candidate_cost, 0.0, 1e6)
         if prior is not None:
             prior = check_float("prior", prior, 0.0, 1e9, low_open=rule == "efficient")
-        self.base, self.rule_name, self.round_size = base, rule, int(round_size)
+        self.base, self.rule_name, self.round_size, self.adapt = base, rule, int(round_size), adapt
         self.dims, self.rays_per_candidate = base.dims, 1
         env = environment_of(base)
         if rule == "paper":
@@ -270,7 +314,8 @@ class AffinitySampler:
         else:
             if levels not in (None, 1):
                 raise ValueError(f"levels applies to the paper rule only: the efficient rule uses one map level, got levels={levels}")
-            self.rule = EfficiencyRule(resolution or 32, floor, candidate_cost, 4.0 if prior is None else prior, env)
+            settle_after = max(self.round_size, SETTLE_CANDIDATES) if adapt == "auto" else None
+            self.rule = EfficiencyRule(resolution or 32, floor, candidate_cost, 4.0 if prior is None else prior, env, settle_after)
         self.resolution = self.rule.height
 
     def map_bytes_per_point(self) -> int:
@@ -311,4 +356,4 @@ class AffinitySampler:
         return self.base.pdf(wi, n)
 
 
-__all__ = ["AffinitySampler", "EfficiencyRule", "MIN_AFFINITY", "PaperRule", "luminance_ratio"]
+__all__ = ["SETTLE_CANDIDATES", "AffinitySampler", "EfficiencyRule", "MIN_AFFINITY", "PaperRule", "luminance_ratio"]
