@@ -28,7 +28,7 @@ from torch_affinity.metrics import relative_luminance_errors
 from torch_affinity.scenes import BUILTIN_SCENES
 
 
-def samplers(env: ta.EnvironmentMap, candidate_cost: float, product_fraction: float) -> dict:
+def samplers(env: ta.EnvironmentMap, candidate_cost: float, product_fraction: float, share_size: int = 16) -> dict:
     env_s, cos_s = ta.EnvironmentSampler(env), ta.CosineSampler(env)
     mis = ta.MixtureSampler(env_s, cos_s, 0.5)
     product = ta.ProductSampler(env)
@@ -43,10 +43,16 @@ def samplers(env: ta.EnvironmentMap, candidate_cost: float, product_fraction: fl
         "product-mis": product_mis,
         "affinity(product)": ta.AffinitySampler(product, candidate_cost=candidate_cost),
         "affinity(product-mis)": ta.AffinitySampler(product_mis, candidate_cost=candidate_cost),
+        "affinity(env) group": ta.AffinitySampler(env_s, candidate_cost=candidate_cost, share="group", share_size=share_size),
+        "affinity(mis) group": ta.AffinitySampler(mis, candidate_cost=candidate_cost, share="group", share_size=share_size),
+        "affinity(product) group": ta.AffinitySampler(product, candidate_cost=candidate_cost, share="group", share_size=share_size),
     }
 
 
-BASE_OF = {"affinity(env)": "env", "affinity(mis)": "mis", "paper(env)": "env", "affinity(product)": "product", "affinity(product-mis)": "product-mis"}
+BASE_OF = {
+    "affinity(env)": "env", "affinity(mis)": "mis", "paper(env)": "env", "affinity(product)": "product", "affinity(product-mis)": "product-mis",
+    "affinity(env) group": "env", "affinity(mis) group": "mis", "affinity(product) group": "product",
+}
 """Each adaptive sampler and its base (ratios at equal time and at equal traced rays)."""
 
 
@@ -135,7 +141,7 @@ def run(args: argparse.Namespace) -> dict:
                  "ns_per_candidate": c_cand * 1e9, "ns_per_ray": c_ray * 1e9, "runs": {}}
         for budget in args.budgets:
             row: dict = {}
-            for label, sampler in samplers(built.env, args.candidate_cost, args.product_fraction).items():
+            for label, sampler in samplers(built.env, args.candidate_cost, args.product_fraction, args.share_size).items():
                 ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=99, **opts)  # warm-up
                 errs, secs, traced, cands = [], 0.0, 0, 0
                 for seed in range(args.seeds):
@@ -201,6 +207,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--points-per-side", type=int, default=16)
     p.add_argument("--reference", type=int, default=65536, help="candidates per point of the reference")
     p.add_argument("--product-fraction", type=float, default=0.7, help="product share of the product-mis mixture (the rest cosine)")
+    p.add_argument("--share-size", type=int, default=16, help="points per share group of the 'group' samplers")
     p.add_argument("--candidate-cost", type=float, default=0.25, help="candidate cost the efficient rule assumes")
     p.add_argument("--engine", choices=["native", "torch"], default=None, help="engine (default: native where it runs)")
     p.add_argument("--threads", type=int, default=None, help="native engine threads (default: the CPU count)")

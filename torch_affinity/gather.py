@@ -21,6 +21,7 @@ from .native import engine as native
 from .samplers import AffinitySampler
 from .samplers.base import DirectionSampler
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
+from .spatial import share_weights, spatial_order
 from .torch_engine import gather_rounds, gather_tiles
 from .validation import (
     MAX_RAYS,
@@ -166,6 +167,33 @@ def gather_irradiance(
         result = gather_irradiance(scene, positions, normals, sampler, main, **options)
         result.seconds = time.perf_counter() - start_time
         return result
+    if isinstance(sampler, AffinitySampler) and sampler.share != "none":
+        # Shared learning: neighbours next to each other, then the gather in that order.
+        order = spatial_order(positions, normals)
+        result = _gather_ordered(
+            scene, positions[order], normals[order], sampler, goal[order], cap[order], share_weights(positions[order], normals[order], sampler.rule.share),
+            ids=order, uniform=None, budget=budget, max_candidates=max_candidates, **options,
+        )
+        inverse = torch.empty_like(order)
+        inverse[order] = torch.arange(P)
+        result = GatherResult(result.irradiance[inverse], result.variance[inverse], result.traced[inverse], result.candidates[inverse], 0.0)
+    else:
+        uniform = None if isinstance(rays, torch.Tensor) else int(rays)
+        result = _gather_ordered(
+            scene, positions, normals, sampler, goal, cap, None, ids=None, uniform=uniform, budget=budget, max_candidates=max_candidates, **options
+        )
+    result.seconds = time.perf_counter() - start_time
+    return check_no_nan(result)
+
+
+def _gather_ordered(
+    scene: Scene | None, positions: torch.Tensor, normals: torch.Tensor, sampler: DirectionSampler, goal: torch.Tensor, cap: torch.Tensor,
+    share_weight: torch.Tensor | None, *, ids: torch.Tensor | None, uniform: int | None, budget: str, max_candidates: int | None, seed: int, sequence: str,
+    ray_epsilon: float, engine: str | None, threads: int | None, group_size: int, tile_rays: int | None, progress: bool,
+) -> GatherResult:
+    """The gather of checked arguments on the chosen engine (points in the order given;
+    ``ids``: the points' original indices, which key their numbers; ``uniform``: the one budget of
+    every point, None for per-point budgets)."""
     traced_budget = budget == "traced"
     runs_natively = native.supports(sampler)
     if engine == "native" and not runs_natively:
@@ -176,20 +204,19 @@ def gather_irradiance(
         with progress_bar(total, "ray" if traced_budget else "candidate", progress and total > PROGRESS_CANDIDATES) as bar:
             sums = native.run(
                 scene, normals, origins, sampler, goal, cap, traced_budget=traced_budget, seed=seed, sequence=sequence, threads=threads,
-                group_size=group_size, progress=bar.update,
+                group_size=group_size, progress=bar.update, share_weight=share_weight, ids=ids,
             )
         mean, var = Moments.from_sums(sums.count, sums.shift, sums.sum1, sums.sum2).mean_and_variance()
         result = GatherResult(mean, var, torch.from_numpy(sums.traced), torch.from_numpy(sums.count), 0.0)
-    elif isinstance(sampler, AffinitySampler) or traced_budget or isinstance(rays, torch.Tensor):
+    elif isinstance(sampler, AffinitySampler) or traced_budget or uniform is None:
         if sampler.rays_per_candidate != 1:
             raise ValueError(f"budget {budget!r} (and per-point budgets) need a sampler with one ray per candidate, not mis-power")
         result = gather_rounds(
             scene, positions, normals, sampler, goal, budget=budget, max_candidates=max_candidates, seed=seed, sequence=sequence,
-            ray_epsilon=ray_epsilon, progress=progress,
+            ray_epsilon=ray_epsilon, progress=progress, share_weight=share_weight, ids=ids,
         )
     else:
         result = gather_tiles(
-            scene, positions, normals, sampler, int(rays), seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, tile_rays=tile_rays, progress=progress
+            scene, positions, normals, sampler, uniform, seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, tile_rays=tile_rays, progress=progress,
         )
-    result.seconds = time.perf_counter() - start_time
-    return check_no_nan(result)
+    return result

@@ -85,6 +85,8 @@ def gather_rounds(
     ray_epsilon: float = DEFAULT_RAY_EPSILON,
     tile_points: int | None = None,
     progress: bool = True,
+    share_weight: torch.Tensor | None = None,
+    ids: torch.Tensor | None = None,
 ) -> GatherResult:
     """The round loop: gather with an :class:`~torch_affinity.samplers.AffinitySampler` (or a
     base sampler, a = 1) in rounds of the sampler's ``round_size`` candidates per point.
@@ -102,6 +104,9 @@ def gather_rounds(
         tile_points: points whose maps are held at once (default: about 2^16 candidates a round,
             and at most :data:`~torch_affinity.validation.MEMORY_LIMIT` bytes of maps).
         progress: show a progress bar on stderr when the gather runs longer than about 2 s.
+        share_weight: (P,) float64 every point's weight of its share group's evidence (a rule
+            with shared learning; tiles then hold whole groups).
+        ids: (P,) int64 the ids keying each point's numbers (default its index).
 
     Returns:
         A :class:`~torch_affinity.estimator.GatherResult`.
@@ -128,6 +133,9 @@ def gather_rounds(
     if map_bytes:
         default_tile = max(1, min(default_tile, MEMORY_LIMIT // map_bytes))
     tile_points = tile_points or default_tile
+    share = getattr(rule, "share", 0)
+    if share:  # tiles of whole share groups
+        tile_points = max(share, tile_points // share * share)
     start_time = time.perf_counter()
     directions = make_sequence(sequence, sampler.dims, seed)
     origins = offset_origins(positions, normals, ray_epsilon)
@@ -141,18 +149,21 @@ def gather_rounds(
             R = len(rows)
             if rule is not None:
                 rule.start(R)
+                if share:
+                    rule.set_share_weights(share_weight[rows])
             done = torch.zeros(R, dtype=torch.int64)
             n_traced = torch.zeros(R, dtype=torch.int64)
             goal, limit = target[rows], cap[rows]
             active = torch.arange(R)
             while active.numel():
                 A, ra = active.numel(), rows[active]
-                u = directions.sample(ra, done[active], K).reshape(-1, sampler.dims)  # (A*K, dims)
+                pid = ra if ids is None else ids[ra]  # the ids keying the points' numbers
+                u = directions.sample(pid, done[active], K).reshape(-1, sampler.dims)  # (A*K, dims)
                 rec = sampler.sample(u, normals[ra, None].expand(A, K, 3).reshape(-1, 3))
                 slots = active.repeat_interleave(K)  # (A*K,) map of each candidate
                 if rule is not None:
                     pixels, a = sampler.acceptance(slots, rec)
-                    keep = (rec.weight > 0) & sampler.roulette(ra, done[active], K, a, seed)
+                    keep = (rec.weight > 0) & sampler.roulette(pid, done[active], K, a, seed)
                 else:
                     a = torch.ones_like(rec.weight)
                     keep = rec.weight > 0

@@ -58,6 +58,7 @@ class _Base:
 class _Rule:
     kind: int
     round_size: int | None
+    share: int  # points per share group (0: none)
     params: np.ndarray  # (5,) prior, tol, floor, cost, settle_after (negative: never)
     heights: np.ndarray  # (levels,) int64
     offsets: np.ndarray  # (levels,) int64
@@ -87,6 +88,7 @@ def _base(sampler) -> _Base | None:
 def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
     """The native description of the acceptance (a = 1 for a base sampler), or None."""
     shape = (env.height, env.width)
+    rule = None
     if not isinstance(sampler, AffinitySampler):
         heights = [1]
         kind, round_size, params, a_min = K.NO_RULE, None, np.array([0.0, 0.0, 0.0, 0.0, -1.0]), [1.0]
@@ -107,8 +109,9 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
             return None
     offsets = np.cumsum([0] + [2 * h * h for h in heights[:-1]])
     rows, cols, nested = cell_tables(heights, shape)
+    share = rule.share if kind == K.EFFICIENT else 0
     return _Rule(
-        kind, round_size, params.astype(np.float64), np.array(heights, np.int64), offsets.astype(np.int64), np.array(a_min, np.float64),
+        kind, round_size, share, params.astype(np.float64), np.array(heights, np.int64), offsets.astype(np.int64), np.array(a_min, np.float64),
         np.stack([o + r.numpy() * (2 * h) for o, r, h in zip(offsets, rows, heights)]), torch.stack(cols).numpy(), np.array(nested, np.bool_),
     )
 
@@ -186,7 +189,7 @@ def _announce_compilation() -> None:
 class _Workspace:
     """One thread's reusable group buffers: maps cleared by an epoch bump, ray buffers."""
 
-    def __init__(self, group: int, pixels: int, rays: int) -> None:
+    def __init__(self, group: int, pixels: int, rays: int, share: int = 0) -> None:
         self.current = np.zeros(group, np.float64)
         self.cells = np.zeros((group * pixels, 4), np.float64)
         self.cells[:, 0] = -1.0
@@ -205,6 +208,11 @@ class _Workspace:
         self.first_ray = np.zeros(group, np.int64)
         self.traced_here = np.zeros(group, np.int64)
         self.check = np.zeros(group, np.int64)
+        groups = -(-group // share) if share else 1
+        self.gcurrent = np.zeros(groups, np.float64)
+        self.gcells = np.zeros((groups * pixels if share else 1, 3), np.float64)
+        self.gcells[:, 0] = -1.0
+        self.gtot = np.zeros((groups, 2), np.float64)
 
 
 @dataclass
@@ -233,6 +241,8 @@ def run(
     group_size: int = DEFAULT_GROUP,
     progress=None,
     timings: dict[str, float] | None = None,
+    share_weight: torch.Tensor | None = None,
+    ids: torch.Tensor | None = None,
 ) -> NativeSums:
     """Run the round loop natively over all points.
 
@@ -250,6 +260,9 @@ def run(
             counted (the rays it traced with ``traced_budget``).
         timings: optional dict receiving the seconds spent in ``"draw"``, ``"trace"`` and
             ``"update"`` (summed over threads; for benchmarks).
+        share_weight: (P,) float64 every point's weight of its share group's evidence (a rule
+            with shared learning: groups then hold whole share groups).
+        ids: (P,) int64 the ids keying each point's numbers (default its index).
 
     Returns:
         The per-point sums (:class:`NativeSums`).
@@ -300,6 +313,11 @@ def run(
 
     pixels = int((2 * rule.heights * rule.heights).sum())
     group, round_size = work_sizes(group_size, P, most, rule.round_size, pixels)
+    share = rule.share
+    if share:  # groups of whole share groups
+        group = max(share, group // share * share)
+    share_np = np.ascontiguousarray(share_weight.numpy(), np.float64) if share else np.zeros(1)
+    ids_np = np.arange(P, dtype=np.int64) if ids is None else np.ascontiguousarray(ids.numpy(), np.int64)
     # Rounds of a group whose points have all settled (the efficient rule): the base's.
     settled_round = max(round_size, free_round(group, most)) if rule.params[4] >= 0 else round_size
     budget = K.TRACED if traced_budget else K.CANDIDATES
@@ -322,13 +340,15 @@ def run(
     def run_group(g0: int) -> int:
         ws = getattr(local, "ws", None)
         if ws is None:
-            ws = local.ws = _Workspace(group, pixels, group * settled_round)
+            ws = local.ws = _Workspace(group, pixels, group * settled_round, share)
         points = np.arange(g0, min(P, g0 + group), dtype=np.int64)
         G = len(points)
         current = ws.current[:G]
         current += 1.0  # empty maps: one epoch bump per slot
         stats = ws.stats[:G]
         stats[:] = 0.0
+        ws.gcurrent += 1.0  # empty group maps
+        ws.gtot[:] = 0.0
         active = np.ones(G, np.bool_)
         still = G
         clock = [0.0, 0.0, 0.0]
@@ -338,11 +358,12 @@ def run(
                 return 0
             t0 = time.perf_counter()
             n = K.draw_round(
-                points, active, k, budget, goal_np, limit_np, done, sums.traced, normals_np, origins_np,
+                points, active, k, budget, goal_np, limit_np, done, sums.traced, normals_np, origins_np, ids_np,
                 seq_kind, keys, halton_table, base.kind, base.fraction,
                 marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
                 product, *prod,
                 rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
+                share, share_np, ws.gcells, ws.gtot, ws.gcurrent,
                 ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
             )
             if n < 0:
@@ -355,7 +376,7 @@ def run(
                 ws.ray_slot, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
                 sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, done,
                 rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.row_terms, rule.col_cells, rule.nested, R,
-                ws.traced_here, ws.check,
+                ws.traced_here, ws.check, share, ws.gcells, ws.gtot, ws.gcurrent,
             )
             if still < 0:
                 raise ValueError("ratings must be finite and non-negative")

@@ -34,6 +34,7 @@ INSIDE = 1.0 - 2.0**-32
 MIX_TOP = 1.0 - 2.0**-53
 MIN_AFFINITY = 1e-6
 ALL_OF = 1.0 - 1e-9
+SHARE_KAPPA = 1.0
 LUM_R, LUM_G, LUM_B = 0.2126, 0.7152, 0.0722
 MASK32 = 0xFFFFFFFF
 
@@ -333,17 +334,31 @@ def efficient_acceptance(cells, q, epoch, scale, prior_m2, inv_pred, prior, floo
 
 
 @_inline
+def group_factor(gcells, qg, epoch, vbar, lam):
+    """``samplers.affinity.group_factor``: ``rho^lam``, with ``rho`` the group's
+    visibility in the cell over its mean, shrunk to 1 by ``SHARE_KAPPA`` pseudo-rays."""
+    svw = 0.0
+    sw = 0.0
+    if gcells[qg, 0] == epoch:
+        svw = gcells[qg, 1]
+        sw = gcells[qg, 2]
+    rho = (svw + SHARE_KAPPA * vbar) / ((sw + SHARE_KAPPA) * vbar)
+    return rho**lam
+
+
+@_inline
 def luminance(r, g, b):
     return r * LUM_R + g * LUM_G + b * LUM_B
 
 
 @_jit
 def draw_round(
-    points, active, K, budget, goal, limit, done, n_traced, normals, origins,
+    points, active, K, budget, goal, limit, done, n_traced, normals, origins, ids,
     seq_kind, keys, halton_table, samp_kind, fraction,
     marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
     product, point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
     rule_kind, current, cells, stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
+    share, share_w, gcells, gtot, gcurrent,
     ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
 ):
     """One round of K candidates for every active slot of a group: numbers, base sample,
@@ -355,7 +370,8 @@ def draw_round(
         goal: (P,) int64 candidates (or traced rays) to reach; limit: (P,) int64 candidate cap.
         done: (P,) int64 candidates drawn so far (indexes the sequences); n_traced: (P,)
             int64 rays traced so far.
-        normals: (P, 3) float64; origins: (P, 3) float32 offset ray origins.
+        normals: (P, 3) float64; origins: (P, 3) float32 offset ray origins; ids: (P,) int64 the
+            points' ids, which key their numbers (their indices, but in a reordered gather).
         seq_kind, keys: numbers; ``keys`` (3,) int64: the direction keys of dims 0 and 1
             (stream 0 of the Halton shifts, or stream 1 of random numbers), then the roulette
             key (stream 8); see ``sequences.hash_uniform``. halton_table: (n, 2) float64
@@ -380,6 +396,12 @@ def draw_round(
             column of every column (``affinity_map.cell_tables``), nested:
             (levels,) bool whether a level's cells are unions of pixels
             (``affinity_map.cell_tables``).
+        share, share_w, gcells, gtot, gcurrent: shared learning of the efficient rule
+            (``samplers.affinity.EfficiencyRule``): points per share group S (0: none), (P,)
+            float64 every point's weight lambda of its group's evidence, the groups' maps
+            ((G / S) * pixels, 3) float64 records (epoch, ``sum v / a``, ``sum 1 / a`` of the
+            visibility v of their points' rays), (G / S, 2) float64 the groups' totals of the
+            same, (G / S,) float64 epochs.
         ray_*: output buffers of at least (active slots) x K rays (slot, origin, float32
             direction, environment pixel row and column, weight ``bw / a``, base weight ``bw``,
             acceptance, predicted radiance).
@@ -413,21 +435,38 @@ def draw_round(
         start = done[p]
         b = point_bin[p] if product else 0
         # Per-point numbers: Halton shifts (dims 0, 1) or random-stream point hashes.
-        h0 = hash32(p ^ keys[0])
-        h1 = hash32(p ^ keys[1])
-        hr = hash32(p ^ keys[2])
+        pid = ids[p]  # the point's own id: its numbers do not depend on the order of the gather
+        h0 = hash32(pid ^ keys[0])
+        h1 = hash32(pid ^ keys[1])
+        hr = hash32(pid ^ keys[2])
         shift0 = hash_unit(h0, 0)
         shift1 = hash_unit(h1, 0)
         # Efficient rule: the point's statistics before the round.
         scale = 0.0
         prior_m2 = 0.0
         inv_pred = 0.0
+        lam = 0.0
+        vbar = 1.0
+        sg = 0
         if rule_kind == EFFICIENT:
             scale, prior_m2, inv_pred = efficient_terms(stats, g, cost, prior)
+            # The group's evidence: its mean visibility, and the point's weight of it.
+            if share > 0:
+                sg = g // share
+                lam = share_w[p]
+                if lam > 0 and gtot[sg, 1] > 0 and gtot[sg, 0] > 0:
+                    vbar = gtot[sg, 0] / gtot[sg, 1]
+                else:
+                    lam = 0.0
             # Every cell's weight sum t is at most the point's total (positive terms, monotone
-            # rounding) and its s2 at least 0, so a >= scale sqrt(prior_m2 / (total + prior)):
-            # when that is >= 1 every acceptance of the round is exactly 1 (no map lookup needed).
-            if scale > 0 and scale * math.sqrt(prior_m2 / (stats[g, 4] + prior)) >= 1.0:
+            # rounding) and its s2 at least 0, and the group's factor rho^lam at least
+            # (kappa / (group total + kappa))^lam (a margin covers rounding), so
+            # a >= scale sqrt(f_min prior_m2 / (total + prior)): when that is >= 1 every
+            # acceptance of the round is exactly 1 (no map lookup needed).
+            f_min = 1.0
+            if lam > 0:
+                f_min = (SHARE_KAPPA / (gtot[sg, 1] + SHARE_KAPPA)) ** lam * (1.0 - 1e-9)
+            if scale > 0 and scale * math.sqrt(f_min * prior_m2 / (stats[g, 4] + prior)) >= 1.0:
                 scale = 0.0
             if stats[g, SETTLED] > 0:  # settled: it no longer adapts (a = 1)
                 scale = 0.0
@@ -509,7 +548,10 @@ def draw_round(
                         q = map_pixel(g, 0, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
                     else:
                         q = g * pixels_per_slot + row_terms[0, er] + col_cells[0, ec]
-                    a = efficient_acceptance(cells, q, current[g], scale, prior_m2, inv_pred, prior, floor_)
+                    pm2 = prior_m2
+                    if lam > 0:
+                        pm2 = prior_m2 * group_factor(gcells, sg * pixels_per_slot + q - g * pixels_per_slot, gcurrent[sg], vbar, lam)
+                    a = efficient_acceptance(cells, q, current[g], scale, pm2, inv_pred, prior, floor_)
             elif rule_kind == PAPER:
                 for level in range(levels):
                     if fine_levels:
@@ -566,6 +608,7 @@ def update_round(
     ray_slot, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
     count, shift, sum1, sum2, n_traced, done,
     rule_kind, current, cells, stats, rule_f, heights, offsets, row_terms, col_cells, nested, R, traced_buffer, check,
+    share, gcells, gtot, gcurrent,
 ):
     """Fold one round's trace into the moments, the traced counts and the rule's state.
 
@@ -578,7 +621,8 @@ def update_round(
         count, shift, sum1, sum2: (P,) int64 and (P, 3) float64 moments (``gather._Moments``).
         n_traced, done: (P,) int64 totals, advanced here.
         rule_kind .. nested: the rule's state, as in :func:`draw_round`; R: (9,) float64
-            the map-to-world rotation; traced_buffer, check: (G,) int64 scratch.
+            the map-to-world rotation; traced_buffer, check: (G,) int64 scratch; share .. gcurrent:
+            the groups' shared maps, as in :func:`draw_round`.
 
     Returns:
         The slots still active, or -1 when a rating is negative or not finite.
@@ -689,6 +733,20 @@ def update_round(
             cells[q, 1] += uu * inv_a
             cells[q, 2] += inv_a
             cells[q, 3] += u_pred * u_pred * inv_a
+            if share > 0:  # the ray's visibility, into its group's map
+                sg = g // share
+                qg = sg * pixels_per_slot + q - g * pixels_per_slot
+                v = got / want if want > 0 else (1.0 if got > 0 else 0.0)
+                if v > 1.0:
+                    v = 1.0
+                if gcells[qg, 0] != gcurrent[sg]:
+                    gcells[qg, 1] = 0.0
+                    gcells[qg, 2] = 0.0
+                    gcells[qg, 0] = gcurrent[sg]
+                gcells[qg, 1] += v * inv_a
+                gcells[qg, 2] += inv_a
+                gtot[sg, 0] += v * inv_a
+                gtot[sg, 1] += inv_a
             stats[g, 1] += u / a
             stats[g, 2] += uu / a
             stats[g, 3] += u_pred * u_pred / a

@@ -130,7 +130,8 @@ def _efficient_acceptance(
             ``sum 1 / a`` of the traced rays per cell); current: (slots,) int32.
         predicted_u2: (slots * 2 h^2,) ``sum u_pred^2 / a`` per cell, ``u_pred`` the value the ray
             would have had unoccluded; inv_predicted: (slots,) ``1 / sum u_pred^2 / a`` per point.
-        prior_m2, scale: (slots,) float64 ``prior * M2`` and ``sqrt(cost / var)`` (0: no roulette).
+        prior_m2: (N,) float64 ``prior * M2`` of each candidate's point (times its group factor);
+            scale: (slots,) float64 ``sqrt(cost / var)`` (0: no roulette).
         floor, prior: the rule's parameters.
 
     Returns:
@@ -141,8 +142,20 @@ def _efficient_acceptance(
     t = torch.where(filled, sum_w[pix], 0.0)  # estimated candidates in the cell
     k = scale[slot]
     share = torch.where(filled, predicted_u2[pix], 0.0) * inv_predicted[slot]  # of the predicted M2
-    a = torch.maximum(k * torch.sqrt((s2 + prior_m2[slot]) / (t + prior)), share * share).clamp(floor, 1.0)
+    a = torch.maximum(k * torch.sqrt((s2 + prior_m2) / (t + prior)), share * share).clamp(floor, 1.0)
     return torch.where(k > 0, a, 1.0)
+
+
+SHARE_KAPPA = 1.0
+"""Pseudo-rays of the group's mean visibility in every cell of its map (shrinks rho to 1)."""
+
+
+def group_factor(sum_vw: torch.Tensor, sum_w: torch.Tensor, vbar: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
+    """The factor of a point's prior second moment in a cell from its group's rays:
+    ``rho^lam``, ``rho = (sum v / a + kappa vbar) / ((sum 1 / a + kappa) vbar)`` the cell's
+    visibility over the group's mean ``vbar`` (all (N,) float64; lam 0: factor 1)."""
+    rho = (sum_vw + SHARE_KAPPA * vbar) / ((sum_w + SHARE_KAPPA) * vbar)
+    return rho**lam
 
 
 class EfficiencyRule:
@@ -150,6 +163,7 @@ class EfficiencyRule:
 
     def __init__(
         self, height: int, floor: float, candidate_cost: float, prior: float, env: EnvironmentMap | None = None, settle_after: int | None = None,
+        share: int = 0,
     ) -> None:
         from ..validation import check_float
 
@@ -160,6 +174,9 @@ class EfficiencyRule:
         self.cost = 1.0 + float(candidate_cost)  # of a traced candidate, in rays
         self.env = env
         self.settle_after = settle_after  # None: never settle
+        self.share = int(share)  # points per share group (0: each point learns alone)
+        self.group_map: AffinityMap | None = None  # per group and cell: sum v / a, sum 1 / a
+        self.share_weight = torch.zeros(0, dtype=torch.float64)
         self.map: AffinityMap | None = None  # per cell: sum u^2 / a, sum 1 / a, sum u_pred^2 / a
 
     def start(self, n_slots: int) -> None:
@@ -173,6 +190,15 @@ class EfficiencyRule:
         self.dimmed = torch.zeros(n_slots, dtype=torch.float64)  # traced rays that returned less than predicted
         self.settled = torch.zeros(n_slots, dtype=torch.bool)
         self._round = (torch.zeros(0, dtype=torch.int64), torch.zeros(1, 0, dtype=torch.int64))  # this round's learning rays: slots, cells
+        if self.share:
+            groups = -(-n_slots // self.share)
+            self.group_map = cleared_map(self.group_map, groups, self.height, 1, 0.0, 0.0, env=self.env)
+            self.group_total = torch.zeros(groups, 2, dtype=torch.float64)
+
+    def set_share_weights(self, weights: torch.Tensor) -> None:
+        """Every slot's weight lambda (n_slots,) float64 of its group's evidence (for the tile
+        :meth:`start` opened; slot s is in group ``s // share``)."""
+        self.share_weight = weights.to(torch.float64)
 
     def pixels(self, slots: torch.Tensor, rec: DirectionSample) -> torch.Tensor:
         """Map cells (1, N) int64 of candidates ``rec`` of points ``slots`` (N,)."""
@@ -190,11 +216,31 @@ class EfficiencyRule:
         var = torch.where(dark, 1.0, var)
         scale = torch.where((var > 0) & ~self.settled, (self.cost / var.clamp_min(1e-300)).sqrt(), torch.zeros_like(var))
         m = self.map
+        prior_m2 = (self.prior * m2)[slots]
+        if self.share:
+            prior_m2 = prior_m2 * self._group_factor(slots, pixels[0])
         return _efficient_acceptance(
             pixels[0], slots, m.epoch, m.current, m.sum_rw, m.sum_w,
-            self.prior * m2, scale, m.extra[0], 1.0 / self.m2_predicted.clamp_min(1e-300),
+            prior_m2, scale, m.extra[0], 1.0 / self.m2_predicted.clamp_min(1e-300),
             self.floor, self.prior,
         )
+
+    def _group_pixels(self, slots: torch.Tensor, pix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Groups (N,) and their maps' cells (N,) of candidates in cells ``pix`` (N,) of ``slots`` (N,)."""
+        groups = slots // self.share
+        pps = self.map.pixels_per_slot
+        return groups, groups * pps + (pix - slots * pps)
+
+    def _group_factor(self, slots: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
+        """``rho^lam`` (N,) per candidate (:func:`group_factor`)."""
+        groups, gpix = self._group_pixels(slots, pix)
+        total = self.group_total[groups]
+        lam = self.share_weight[slots]
+        lam = torch.where((lam > 0) & (total[:, 1] > 0) & (total[:, 0] > 0), lam, 0.0)
+        vbar = torch.where(lam > 0, total[:, 0] / torch.where(lam > 0, total[:, 1], 1.0), 1.0)
+        g = self.group_map
+        filled = g.epoch[gpix] == g.current[groups]
+        return group_factor(torch.where(filled, g.sum_rw[gpix], 0.0), torch.where(filled, g.sum_w[gpix], 0.0), vbar, lam)
 
     def observe(self, feedback: Feedback) -> None:
         """Add the traced rays' unweighted luminance values ``u``, ``u_pred`` (``f / p``, returned
@@ -208,6 +254,12 @@ class EfficiencyRule:
         self._round = (slots, feedback.pixels[:, learning])
         w = 1.0 / a
         self.map.update(slots, None, u * u, w, feedback.pixels[:, learning], extra=(u_pred * u_pred * w)[None])
+        if self.share and slots.numel():
+            got, want = luminance(returned.to(torch.float64)), luminance(predicted.to(torch.float64))
+            v = torch.where(want > 0, got / torch.where(want > 0, want, 1.0), (got > 0).to(torch.float64)).clamp(max=1.0)
+            groups, gpix = self._group_pixels(slots, feedback.pixels[0, learning])
+            self.group_map.update(groups, None, v, w, gpix[None])
+            self.group_total.index_add_(0, groups, torch.stack((v * w, w), 1))
         self.e_sum.index_add_(0, slots, u / a)
         self.m2_sum.index_add_(0, slots, u * u / a)
         self.m2_predicted.index_add_(0, slots, u_pred * u_pred / a)
@@ -269,6 +321,13 @@ class AffinitySampler:
             group of points that have all settled runs in the base sampler's rounds. The decision
             depends on earlier rounds only, so the estimate stays unbiased. ``"always"``: every
             point adapts to the end (the ``"paper"`` rule always does).
+        share: ``"none"`` (default): every point learns from its own rays; ``"group"``: points are
+            ordered spatially (:func:`~torch_affinity.spatial.spatial_order`) and cut into groups of
+            ``share_size``; the acceptance of a point in a round also uses its group's rays of the
+            earlier rounds (their visibility per map cell), weighted by the point's similarity to
+            the group (:func:`~torch_affinity.spatial.share_weights`) and handed over to the point's
+            own rays as they accumulate. Still unbiased (earlier rounds only). ``"efficient"`` only.
+        share_size: points per share group.
 
     Raises:
         ValueError: unknown rule or out-of-range parameters.
@@ -287,6 +346,8 @@ class AffinitySampler:
         floor: float = 0.1,
         candidate_cost: float = 0.25,
         adapt: str = "auto",
+        share: str = "none",
+        share_size: int = 16,
     ) -> None:
         from ..validation import MAX_MAP_LEVELS, MAX_MAP_RESOLUTION, MAX_ROUND, check_choice, check_float, check_int
 
@@ -296,6 +357,8 @@ class AffinitySampler:
             raise ValueError("the affinity sampler needs a base sampler with one ray per candidate (not mis-power)")
         rule = check_choice("rule", rule, ("efficient", "paper"))
         adapt = check_choice("adapt", adapt, ("auto", "always"))
+        share = check_choice("share", share, ("none", "group"))
+        share_size = check_int("share_size", share_size, 1, 1024)
         round_size = check_int("round_size", round_size, 1, MAX_ROUND)
         if resolution is not None:
             resolution = check_int("resolution", resolution, 1, MAX_MAP_RESOLUTION)
@@ -306,16 +369,20 @@ class AffinitySampler:
         candidate_cost = check_float("candidate_cost", candidate_cost, 0.0, 1e6)
         if prior is not None:
             prior = check_float("prior", prior, 0.0, 1e9, low_open=rule == "efficient")
-        self.base, self.rule_name, self.round_size, self.adapt = base, rule, int(round_size), adapt
+        self.base, self.rule_name, self.round_size, self.adapt, self.share = base, rule, int(round_size), adapt, share
         self.dims, self.rays_per_candidate = base.dims, 1
         env = environment_of(base)
+        if rule == "paper" and share != "none":
+            raise ValueError("share applies to the efficient rule only")
         if rule == "paper":
             self.rule: AcceptanceRule = PaperRule(resolution or 16, levels or 5, tol, 1.0 if prior is None else prior, rating or luminance_ratio, env)
         else:
             if levels not in (None, 1):
                 raise ValueError(f"levels applies to the paper rule only: the efficient rule uses one map level, got levels={levels}")
             settle_after = max(self.round_size, SETTLE_CANDIDATES) if adapt == "auto" else None
-            self.rule = EfficiencyRule(resolution or 32, floor, candidate_cost, 4.0 if prior is None else prior, env, settle_after)
+            self.rule = EfficiencyRule(
+                resolution or 32, floor, candidate_cost, 4.0 if prior is None else prior, env, settle_after, share_size if share == "group" else 0
+            )
         self.resolution = self.rule.height
 
     def map_bytes_per_point(self) -> int:

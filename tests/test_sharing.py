@@ -1,0 +1,166 @@
+"""Shared learning (``AffinitySampler(share="group")``): unbiased, grouping changes only the variance,
+results independent of threads and native group sizes.
+
+Points of one share group are not independent replicates in general, but their errors are
+uncorrelated: a candidate's error has conditional mean 0 given every ray of the earlier rounds
+(its acceptance is a function of those, its numbers are its own), so errors of two points, in
+the same round or in different ones, have zero covariance. The z-tests over points below are
+therefore valid.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import trimesh
+
+import torch_affinity as ta
+from conftest import up_points
+from torch_affinity.scenes import window_room
+from torch_affinity.spatial import share_weights, spatial_order
+from torch_affinity.testing import assert_unbiased, detectable_relative_bias
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+R_CAP, D_CAP = 1.0, 1.25
+
+
+def sphere_cap_scene() -> ta.Scene:
+    sphere = trimesh.creation.icosphere(subdivisions=6, radius=R_CAP)
+    sphere.apply_translation([0.0, 0.0, D_CAP])
+    return ta.Scene.from_trimesh(sphere)
+
+
+def bases(env: ta.EnvironmentMap) -> dict:
+    return {
+        "env": ta.EnvironmentSampler(env),
+        "mis": ta.MixtureSampler(ta.EnvironmentSampler(env), ta.CosineSampler(env), 0.5),
+        "product": ta.ProductSampler(env),
+        "cosine": ta.CosineSampler(env),
+    }
+
+
+SHARED = dict(share="group", share_size=16, resolution=8, prior=1.0)  # coarse cells, light prior: real rejection
+
+
+@pytest.mark.parametrize("base", ["env", "mis", "product", "cosine"])
+def test_sphere_cap_unbiased_with_sharing(base: str) -> None:
+    """A sphere hides a cone above the points: E = pi L (1 - (R / d)^2)."""
+    env = ta.EnvironmentMap.constant(1.0, 16)
+    P, M = 512, 128
+    pos, nrm = up_points(P)
+    # (All at the origin, where the closed form holds: the groups share everything.)
+    sampler = ta.AffinitySampler(bases(env)[base], **SHARED)
+    r = ta.gather_irradiance(sphere_cap_scene(), pos, nrm, sampler, M, seed=7)
+    exact = math.pi * (1 - (R_CAP / D_CAP) ** 2)
+    assert detectable_relative_bias(r.irradiance[:, 0], exact) < 0.01
+    assert_unbiased(r.irradiance, exact, z_max=4.0, what=f"sphere cap, shared, {base}")
+    plain = ta.gather_irradiance(sphere_cap_scene(), pos, nrm, bases(env)[base], M, seed=7)
+    assert r.traced.sum() < 0.95 * plain.traced.sum()  # the roulette really rejected (into the sphere)
+
+
+def thin_wall() -> tuple[ta.Scene, ta.EnvironmentMap, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A thin wall in the plane x = 0 with points 0.05 either side, interleaved along it, under a
+    map of radiance 4 towards +x and 1 towards -x: neighbours with opposite visibility.
+
+    A point at x > 0 sees the bright half (the wall hides the dim one): E = 4 pi / 2; a point at
+    x < 0 sees only the dim half: E = pi / 2. (Directions over the wall's top, 200 above the
+    points, or round its ends, 2000 away, pass within 2.3e-4 rad of the zenith or of the wall's
+    direction: their radiance-weighted measure is below 1e-4 of pi / 2, far below what these
+    tests resolve.)"""
+    wall = trimesh.creation.box(extents=(0.01, 4000.0, 200.0))
+    wall.apply_translation((0.0, 0.0, 100.0))
+    H = 16
+    rgb = torch.ones(H, 2 * H, 3)
+    phi = (torch.arange(2 * H) + 0.5) * (2 * math.pi / (2 * H))
+    rgb[:, torch.cos(phi) > 0] = 4.0  # columns of +x directions (W divisible by 4: exact halves)
+    env = ta.EnvironmentMap(rgb)
+    P = 512
+    pos = torch.zeros(P, 3)
+    side = torch.where(torch.arange(P) % 2 == 0, 1.0, -1.0)
+    pos[:, 0] = 0.05 * side
+    pos[:, 1] = torch.linspace(-1.0, 1.0, P)
+    nrm = torch.tensor([0.0, 0.0, 1.0]).expand(P, 3).clone()
+    exact = torch.where(side > 0, 4.0 * math.pi / 2, math.pi / 2).to(torch.float64)
+    return ta.Scene.from_trimesh(wall), env, pos, nrm, exact
+
+
+@pytest.mark.parametrize("base", ["env", "mis", "product"])
+def test_thin_wall_neighbours_with_opposite_visibility(base: str) -> None:
+    """Built to tempt a biased implementation: a group mixes points on both sides of the wall, so
+    each side's acceptance is steered by rays of the other; each side must still be unbiased."""
+    scene, env, pos, nrm, exact = thin_wall()
+    order = spatial_order(pos, nrm)
+    sides = (pos[order, 0] > 0).reshape(-1, 16)
+    assert bool((sides.any(1) & ~sides.all(1)).any())  # some share group really holds both sides
+    r = ta.gather_irradiance(scene, pos, nrm, ta.AffinitySampler(bases(env)[base], **SHARED), 1024, seed=3)
+    for name, mask in (("bright side", pos[:, 0] > 0), ("dim side", pos[:, 0] < 0)):
+        err = r.irradiance[mask, 0] - exact[mask]
+        assert detectable_relative_bias(r.irradiance[mask, 0], float(exact[mask][0])) < 0.01
+        assert_unbiased(err, 0.0, z_max=4.0, what=f"thin wall, {name}, {base}")
+
+
+def test_grouping_changes_only_the_variance() -> None:
+    """The same points, shared in groups of 8 or of 32 (the numbers are keyed by the point, not by
+    its place in the order): the paired differences are 0 within their errors."""
+    scene, env, pos, nrm, exact = thin_wall()
+    sampler = lambda size: ta.AffinitySampler(ta.EnvironmentSampler(env), **{**SHARED, "share_size": size})  # noqa: E731
+    a = ta.gather_irradiance(scene, pos, nrm, sampler(8), 128, seed=5)
+    b = ta.gather_irradiance(scene, pos, nrm, sampler(32), 128, seed=5)
+    assert not torch.equal(a.traced, b.traced)  # the groups did steer differently
+    assert_unbiased((a.irradiance - b.irradiance)[:, 0], 0.0, z_max=4.0, what="groups of 8 against groups of 32")
+
+
+@pytest.mark.parametrize("threads,group", [(1, 16), (1, 40), (2, 48), (3, 1000)])
+def test_independent_of_threads_and_native_groups(threads: int, group: int) -> None:
+    """Native groups hold whole share groups (a group size not a multiple of 16 is rounded down):
+    bit-identical results for any thread count and group size."""
+    built = window_room(points_per_side=12)
+    scene = built.scene()
+    make = lambda: ta.AffinitySampler(ta.EnvironmentSampler(built.env), share="group")  # noqa: E731
+    ref = ta.gather_irradiance(scene, built.positions, built.normals, make(), 64, seed=2)
+    got = ta.gather_irradiance(scene, built.positions, built.normals, make(), 64, seed=2, threads=threads, group_size=group)
+    assert torch.equal(ref.irradiance, got.irradiance) and torch.equal(ref.variance, got.variance)
+    assert torch.equal(ref.traced, got.traced) and torch.equal(ref.candidates, got.candidates)
+
+
+def test_sharing_learns_from_neighbours() -> None:
+    """In the window room a point sees the window only now and then; its group's rays tell it early
+    which cells are walls: fewer rays are traced than when every point learns alone."""
+    built = window_room(points_per_side=16)
+    scene = built.scene()
+    alone = ta.gather_irradiance(scene, built.positions, built.normals, ta.AffinitySampler(ta.EnvironmentSampler(built.env)), 128, seed=1)
+    shared = ta.gather_irradiance(
+        scene, built.positions, built.normals, ta.AffinitySampler(ta.EnvironmentSampler(built.env), share="group"), 128, seed=1
+    )
+    assert shared.traced.sum() < 0.95 * alone.traced.sum()
+
+
+def test_spatial_order_and_weights() -> None:
+    g = torch.Generator().manual_seed(0)
+    pos = torch.rand(200, 3, generator=g)
+    nrm = torch.nn.functional.normalize(torch.randn(200, 3, generator=g), dim=1)
+    order = spatial_order(pos, nrm)
+    assert torch.equal(torch.sort(order).values, torch.arange(200))  # a permutation
+    assert torch.equal(order, spatial_order(pos, nrm))  # deterministic
+    up = torch.tensor([0.0, 0.0, 1.0]).expand(200, 3)
+    o = spatial_order(pos, up)  # one normal class: Morton order of position alone
+    step = (pos[o[1:]] - pos[o[:-1]]).norm(dim=1).mean()
+    assert step < 0.5 * (pos[1:] - pos[:-1]).norm(dim=1).mean()  # neighbours, not random pairs
+    w = share_weights(pos[order], nrm[order], 16)
+    assert w.shape == (200,) and bool(((w >= 0) & (w <= 1)).all())
+    # A point facing away from its group gets no weight; a lone point (a group of one) neither.
+    flipped = nrm[order].clone()
+    flipped[0] = -flipped[1:16].mean(0)
+    assert share_weights(pos[order], flipped, 16)[0] == 0.0
+    assert share_weights(pos[:1], nrm[:1], 16)[0] == 0.0
+
+
+def test_sharing_is_refused_for_the_paper_rule() -> None:
+    env = ta.EnvironmentMap.constant(1.0, 8)
+    with pytest.raises(ValueError, match="efficient rule"):
+        ta.AffinitySampler(ta.EnvironmentSampler(env), rule="paper", share="group")
+    with pytest.raises(ValueError, match="share"):
+        ta.AffinitySampler(ta.EnvironmentSampler(env), share="pilot")
