@@ -191,8 +191,9 @@ class _Workspace:
 
     def __init__(self, group: int, pixels: int, rays: int, share: int = 0) -> None:
         self.current = np.zeros(group, np.float64)
+        # Epoch 0 in every record: empty, since a slot's epoch is bumped to 1 or more before use
+        # (and the pages of np.zeros stay untouched until a record is written).
         self.cells = np.zeros((group * pixels, 4), np.float64)
-        self.cells[:, 0] = -1.0
         self.stats = np.zeros((group, 7), np.float64)
         self.ray_slot = np.empty(rays, np.int64)
         self.ray_o = np.empty((rays, 3), np.float32)
@@ -211,7 +212,6 @@ class _Workspace:
         groups = -(-group // share) if share else 1
         self.gcurrent = np.zeros(groups, np.float64)
         self.gcells = np.zeros((groups * pixels if share else 1, 3), np.float64)
-        self.gcells[:, 0] = -1.0
         self.gtot = np.zeros((groups, 2), np.float64)
 
 

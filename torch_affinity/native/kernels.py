@@ -335,15 +335,14 @@ def efficient_acceptance(cells, q, epoch, scale, prior_m2, inv_pred, prior, floo
 
 @_inline
 def group_factor(gcells, qg, epoch, vbar, lam):
-    """``samplers.affinity.group_factor``: ``rho^lam``, with ``rho`` the group's
-    visibility in the cell over its mean, shrunk to 1 by ``SHARE_KAPPA`` pseudo-rays."""
+    """``samplers.affinity.group_factor``: the group's visibility in the cell over its mean, its
+    rays counted lam times each and shrunk to 1 by ``SHARE_KAPPA`` pseudo-rays."""
     svw = 0.0
     sw = 0.0
     if gcells[qg, 0] == epoch:
         svw = gcells[qg, 1]
         sw = gcells[qg, 2]
-    rho = (svw + SHARE_KAPPA * vbar) / ((sw + SHARE_KAPPA) * vbar)
-    return rho**lam
+    return (lam * svw + SHARE_KAPPA * vbar) / ((lam * sw + SHARE_KAPPA) * vbar)
 
 
 @_inline
@@ -459,13 +458,13 @@ def draw_round(
                 else:
                     lam = 0.0
             # Every cell's weight sum t is at most the point's total (positive terms, monotone
-            # rounding) and its s2 at least 0, and the group's factor rho^lam at least
-            # (kappa / (group total + kappa))^lam (a margin covers rounding), so
+            # rounding) and its s2 at least 0, and the group's factor at least
+            # kappa / (lam group total + kappa) (a margin covers rounding), so
             # a >= scale sqrt(f_min prior_m2 / (total + prior)): when that is >= 1 every
             # acceptance of the round is exactly 1 (no map lookup needed).
             f_min = 1.0
             if lam > 0:
-                f_min = (SHARE_KAPPA / (gtot[sg, 1] + SHARE_KAPPA)) ** lam * (1.0 - 1e-9)
+                f_min = SHARE_KAPPA / (lam * gtot[sg, 1] + SHARE_KAPPA) * (1.0 - 1e-9)
             if scale > 0 and scale * math.sqrt(f_min * prior_m2 / (stats[g, 4] + prior)) >= 1.0:
                 scale = 0.0
             if stats[g, SETTLED] > 0:  # settled: it no longer adapts (a = 1)

@@ -151,11 +151,11 @@ SHARE_KAPPA = 1.0
 
 
 def group_factor(sum_vw: torch.Tensor, sum_w: torch.Tensor, vbar: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
-    """The factor of a point's prior second moment in a cell from its group's rays:
-    ``rho^lam``, ``rho = (sum v / a + kappa vbar) / ((sum 1 / a + kappa) vbar)`` the cell's
-    visibility over the group's mean ``vbar`` (all (N,) float64; lam 0: factor 1)."""
-    rho = (sum_vw + SHARE_KAPPA * vbar) / ((sum_w + SHARE_KAPPA) * vbar)
-    return rho**lam
+    """The factor of a point's prior second moment in a cell from its group's rays: the cell's
+    visibility over the group's mean ``vbar``, each group ray counted ``lam`` times and shrunk to
+    1 by ``kappa`` pseudo-rays, ``(lam sum v / a + kappa vbar) / ((lam sum 1 / a + kappa) vbar)``
+    (all (N,) float64; lam 0: factor 1)."""
+    return (lam * sum_vw + SHARE_KAPPA * vbar) / ((lam * sum_w + SHARE_KAPPA) * vbar)
 
 
 class EfficiencyRule:
@@ -232,7 +232,7 @@ class EfficiencyRule:
         return groups, groups * pps + (pix - slots * pps)
 
     def _group_factor(self, slots: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
-        """``rho^lam`` (N,) per candidate (:func:`group_factor`)."""
+        """The group factor (N,) of every candidate (:func:`group_factor`)."""
         groups, gpix = self._group_pixels(slots, pix)
         total = self.group_total[groups]
         lam = self.share_weight[slots]
