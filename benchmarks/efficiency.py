@@ -2,10 +2,13 @@
 
 For each scene, sampler and budget: relative MSE against a high-count reference (the best of
 three robust samplers in a pilot, independent random streams; its own variance, estimated from
-two halves, is taken off, so that errors below the reference's are still measured without bias), wall time, traced and candidate counts, the efficiency
-``1 / (relMSE x time)`` and the ratio affinity / base at equal time, with a bootstrap confidence
-interval over points; also the ratio at equal traced rays, ``1 / (relMSE x traced)``, and the
-measured cost of a candidate relative to a traced ray.
+two halves, is taken off, so that errors below the reference's are still measured without
+bias), wall time, traced and candidate counts, the efficiency ``1 / (relMSE x time)``; every
+sampler against ``mis`` at equal time, and each adaptive sampler against its base at equal time
+and at equal traced rays (``1 / (relMSE x traced)``), with bootstrap confidence intervals over
+points, and the distribution over points of that gain (each point's estimated variance x its
+traced rays, base over adaptive: the worst decile and the median); also the measured cost of a
+candidate relative to a traced ray.
 
     python benchmarks/efficiency.py --json efficiency.json [--engine native|torch] [--threads N]
 
@@ -25,7 +28,7 @@ import torch
 import torch_affinity as ta
 from torch_affinity.envmap import luminance
 from torch_affinity.metrics import relative_luminance_errors
-from torch_affinity.scenes import BUILTIN_SCENES
+from torch_affinity.scenes import BENCHMARK_SCENES
 
 
 def samplers(env: ta.EnvironmentMap, candidate_cost: float, product_fraction: float, share_size: int = 16) -> dict:
@@ -125,7 +128,7 @@ def bootstrap_ratio(err_a: torch.Tensor, t_a: float, err_b: torch.Tensor, t_b: f
 def run(args: argparse.Namespace) -> dict:
     results: dict = {"command": "python benchmarks/efficiency.py " + " ".join(args.argv), "load_average_start": os.getloadavg(), "scenes": {}}
     for name in args.scenes:
-        built = BUILTIN_SCENES[name](points_per_side=args.points_per_side)
+        built = BENCHMARK_SCENES[name](points_per_side=args.points_per_side)
         scene = built.scene()
         pos, nrm = built.positions, built.normals
         ref, ref_var, ref_name = reference(scene, pos, nrm, built.env, args.reference)
@@ -143,16 +146,19 @@ def run(args: argparse.Namespace) -> dict:
             row: dict = {}
             for label, sampler in samplers(built.env, args.candidate_cost, args.product_fraction, args.share_size).items():
                 ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=99, **opts)  # warm-up
-                errs, secs, traced, cands = [], 0.0, 0, 0
+                errs, secs, traced, cands, cost = [], 0.0, 0, 0, 0.0
                 for seed in range(args.seeds):
                     r = ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=seed, **opts)
                     errs.append(rel_mse(r.irradiance, ref, ref_var))
                     secs += r.seconds
                     traced += int(r.traced.sum())
                     cands += int(r.candidates.sum())
+                    # Per point: its estimated variance (luminance, of the estimate) x its traced rays.
+                    cost = cost + luminance(r.variance.to(torch.float64)) * r.traced.to(torch.float64)
                 err = torch.stack(errs).mean(0)  # (P,)
                 row[label] = {
                     "err": err,
+                    "variance_x_traced": cost / args.seeds,
                     "rel_mse": float(err.mean()),
                     "seconds": secs / args.seeds,
                     "traced_per_point": traced / args.seeds / len(pos),
@@ -164,13 +170,19 @@ def run(args: argparse.Namespace) -> dict:
                 a["ci95_equal_time"] = bootstrap_ratio(a["err"], a["seconds"], b["err"], b["seconds"])
                 a["efficiency_ratio_equal_traced"] = (b["rel_mse"] * b["traced_per_point"]) / (a["rel_mse"] * a["traced_per_point"])
                 a["ci95_equal_traced"] = bootstrap_ratio(a["err"], a["traced_per_point"], b["err"], b["traced_per_point"])
+                # The distribution over points of the gain at equal traced rays, from each point's
+                # own variance estimate (steadier per point than its squared error): worst decile, median.
+                lit = b["variance_x_traced"] > 0
+                gain = b["variance_x_traced"][lit] / a["variance_x_traced"][lit].clamp_min(1e-300)
+                quantiles = torch.quantile(gain, torch.tensor([0.1, 0.5], dtype=gain.dtype)) if lit.any() else torch.ones(2)
+                a["point_gain_equal_traced_p10_p50"] = [float(q) for q in quantiles]
             mis = row["mis"]
             for v in row.values():
                 v["vs_mis_equal_time"] = (mis["rel_mse"] * mis["seconds"]) / (v["rel_mse"] * v["seconds"])
                 v["ci95_vs_mis"] = bootstrap_ratio(v["err"], v["seconds"], mis["err"], mis["seconds"])
             for v in row.values():
                 v["efficiency"] = 1.0 / (v["rel_mse"] * v["seconds"])
-                del v["err"]
+                del v["err"], v["variance_x_traced"]
             table["runs"][str(budget)] = row
         results["scenes"][name] = table
         print_scene(name, table)
@@ -192,8 +204,10 @@ def print_scene(name: str, table: dict) -> None:
             if "efficiency_ratio_equal_time" in v:
                 lo, hi = v["ci95_equal_time"]
                 lo2, hi2 = v["ci95_equal_traced"]
+                p10, p50 = v["point_gain_equal_traced_p10_p50"]
                 extra += (f"{v['efficiency_ratio_equal_time']:5.2f}x [{lo:.2f}, {hi:.2f}]".ljust(26)
-                         + f" {v['efficiency_ratio_equal_traced']:5.2f}x [{lo2:.2f}, {hi2:.2f}]")
+                         + f" {v['efficiency_ratio_equal_traced']:5.2f}x [{lo2:.2f}, {hi2:.2f}]".ljust(24)
+                         + f"  points p10 {p10:.2f}x p50 {p50:.2f}x")
             print(f"{budget:>6} {label:<21} {v['rel_mse']:9.3g} {v['seconds']:7.3f} {v['traced_per_point']:7.1f} {v['candidates_per_point']:6.0f}  {extra}")
 
 
@@ -201,7 +215,7 @@ def main(argv: list[str] | None = None) -> None:
     import sys
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenes", nargs="+", default=list(BUILTIN_SCENES), choices=list(BUILTIN_SCENES))
+    p.add_argument("--scenes", nargs="+", default=list(BENCHMARK_SCENES), choices=list(BENCHMARK_SCENES))
     p.add_argument("--budgets", nargs="+", type=int, default=[64, 256])
     p.add_argument("--seeds", type=int, default=4)
     p.add_argument("--points-per-side", type=int, default=16)

@@ -164,3 +164,24 @@ def test_sharing_is_refused_for_the_paper_rule() -> None:
         ta.AffinitySampler(ta.EnvironmentSampler(env), rule="paper", share="group")
     with pytest.raises(ValueError, match="share"):
         ta.AffinitySampler(ta.EnvironmentSampler(env), share="pilot")
+
+
+def test_two_window_room_lamp_and_windows() -> None:
+    """The benchmark's emitting scene: the lamp lights the floor below it (an estimate well above
+    the same room's with a black lamp, by more than its error), and both windows let light in."""
+    from torch_affinity.scenes import BENCHMARK_SCENES, two_window_room
+
+    assert "two_window_room" in BENCHMARK_SCENES
+    built = two_window_room(points_per_side=8)
+    scene = built.scene()
+    assert scene.emissive
+    sampler = ta.MixtureSampler(ta.EnvironmentSampler(built.env), ta.CosineSampler(built.env), 0.5)
+    lit = ta.gather_irradiance(scene, built.positions, built.normals, sampler, 8192, seed=1)
+    dark = ta.gather_irradiance(ta.Scene.from_trimesh(built.meshes), built.positions, built.normals, sampler, 8192, seed=1)
+    below = built.positions[:, :2].norm(dim=1) < 0.5  # under the 1 x 1 lamp
+    assert below.any()
+    gap = lit.irradiance[below, 0] - dark.irradiance[below, 0]
+    assert bool((gap > 4 * (lit.variance[below, 0] + dark.variance[below, 0]).sqrt()).all())
+    # Light from both sides: points near each window's wall see it (the -X window faces away from the sun).
+    east, west = built.positions[:, 0] > 2.0, built.positions[:, 0] < -2.0
+    assert dark.irradiance[east, 0].mean() > 0 and dark.irradiance[west, 0].mean() > 0

@@ -101,26 +101,56 @@ def sphere_shadow(points_per_side: int = 16, env_height: int = 64, seed: int = 0
     return BuiltinScene("sphere_shadow", [sphere, ground_plane()], env, pos, nrm)
 
 
-def window_room(points_per_side: int = 16, env_height: int = 64, seed: int = 0) -> BuiltinScene:
-    """A closed 6 x 6 x 3 room lit through one 1 x 1 window in the +X wall: points on the floor."""
-    rng = np.random.default_rng(seed)
+def _room(windows: tuple[int, ...]) -> list[trimesh.Trimesh]:
+    """A closed 6 x 6 x 3 room of slabs 0.1 thick, with a 1 x 1 window (y in [-0.5, 0.5], z in
+    [1.5, 2.5]) in the +X wall (``+1`` in ``windows``) and/or the -X wall (``-1``)."""
     t = 0.1
     slabs = [
         ((6 + 2 * t, 6 + 2 * t, t), (0, 0, -t / 2)),  # floor
         ((6 + 2 * t, 6 + 2 * t, t), (0, 0, 3 + t / 2)),  # ceiling
-        ((t, 6 + 2 * t, 3), (-3 - t / 2, 0, 1.5)),  # -X wall
         ((6, t, 3), (0, -3 - t / 2, 1.5)),  # -Y wall
         ((6, t, 3), (0, 3 + t / 2, 1.5)),  # +Y wall
-        # +X wall with a window spanning y in [-0.5, 0.5], z in [1.5, 2.5]
-        ((t, 6 + 2 * t, 1.5), (3 + t / 2, 0, 0.75)),
-        ((t, 6 + 2 * t, 0.5), (3 + t / 2, 0, 2.75)),
-        ((t, 2.5 + t, 1.0), (3 + t / 2, -1.75 - t / 2, 2.0)),
-        ((t, 2.5 + t, 1.0), (3 + t / 2, 1.75 + t / 2, 2.0)),
     ]
-    meshes = [trimesh.creation.box(extents=e, transform=trimesh.transformations.translation_matrix(c)) for e, c in slabs]
+    for side in (1, -1):
+        x = side * (3 + t / 2)
+        if side in windows:  # the wall around the window
+            slabs += [
+                ((t, 6 + 2 * t, 1.5), (x, 0, 0.75)),
+                ((t, 6 + 2 * t, 0.5), (x, 0, 2.75)),
+                ((t, 2.5 + t, 1.0), (x, -1.75 - t / 2, 2.0)),
+                ((t, 2.5 + t, 1.0), (x, 1.75 + t / 2, 2.0)),
+            ]
+        else:
+            slabs.append(((t, 6 + 2 * t, 3), (x, 0, 1.5)))
+    return [trimesh.creation.box(extents=e, transform=trimesh.transformations.translation_matrix(c)) for e, c in slabs]
+
+
+def window_room(points_per_side: int = 16, env_height: int = 64, seed: int = 0) -> BuiltinScene:
+    """A closed 6 x 6 x 3 room lit through one 1 x 1 window in the +X wall: points on the floor."""
+    rng = np.random.default_rng(seed)
     pos, nrm = _ground_grid(points_per_side, 2.8, rng)
     env = EnvironmentMap(sky_map(env_height, (0.8, 0.1, 0.45)))
-    return BuiltinScene("window_room", meshes, env, pos, nrm)
+    return BuiltinScene("window_room", _room((1,)), env, pos, nrm)
+
+
+LAMP_RADIANCE = 8.0
+"""Radiance of the ceiling lamp of :func:`two_window_room`."""
+
+
+def two_window_room(points_per_side: int = 16, env_height: int = 64, seed: int = 0) -> BuiltinScene:
+    """The room of :func:`window_room` with a second window in the opposite (-X) wall and a
+    1 x 1 ceiling lamp mesh of radiance :data:`LAMP_RADIANCE`: points on the floor see different
+    light sources (the sunlit window, the other window, the lamp) depending on where they are,
+    so neighbours differ. (An emitting mesh: a benchmark scene, not one of
+    :data:`BUILTIN_SCENES`, whose ``example`` files carry no radiance.)"""
+    rng = np.random.default_rng(seed)
+    lamp = trimesh.creation.box(extents=(1.0, 1.0, 0.05), transform=trimesh.transformations.translation_matrix((0.0, 0.0, 2.97)))
+    meshes = _room((1, -1)) + [lamp]
+    radiance = np.zeros((len(meshes), 3), np.float32)
+    radiance[-1] = LAMP_RADIANCE
+    pos, nrm = _ground_grid(points_per_side, 2.8, rng)
+    env = EnvironmentMap(sky_map(env_height, (0.8, 0.1, 0.45)))
+    return BuiltinScene("two_window_room", meshes, env, pos, nrm, radiance)
 
 
 def open_sky(points_per_side: int = 16, env_height: int = 64, seed: int = 0) -> BuiltinScene:
@@ -171,3 +201,6 @@ BUILTIN_SCENES = {
     "clutter": clutter,
     "one_pixel_sun": one_pixel_sun,
 }
+
+BENCHMARK_SCENES = {**BUILTIN_SCENES, "two_window_room": two_window_room}
+"""The built-in scenes and the benchmark's emitting one."""
