@@ -115,7 +115,9 @@ def test_gather_options(example: Path, tmp_path: Path) -> None:
     assert main(argv) == 0
     check_output(load(out), 16, rays=8)
     # The product mixture takes the fraction too, alone or as the affinity sampler's base.
-    for sampler, extra in (("product-mis", []), ("affinity", ["--base", "product-mis"]), ("affinity", ["--base", "product-mis", "--adapt", "always"])):
+    for sampler, extra in (
+        ("product-mis", []), ("affinity", ["--base", "product-mis"]), ("affinity", ["--base", "product-mis", "--adapt", "always", "--share", "group"]),
+    ):
         argv = gather_args(example, out, sampler=sampler, rays=8) + [*extra, "--mis-fraction", "0.8"]
         assert main(argv) == 0
         check_output(load(out), 16, rays=8)

@@ -182,6 +182,8 @@ def _add_gather(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--prior", type=float, default=None, help="prior weight of cleared map pixels (default 1 paper, 4 efficient)")
     p.add_argument("--floor", type=float, default=None, help="efficient rule: lowest acceptance, in (0, 1] (default 0.1)")
     p.add_argument("--candidate-cost", type=float, default=None, help="efficient rule: candidate cost in traced rays (default 0.25)")
+    p.add_argument("--share", choices=("none", "group"), default=None,
+                   help="efficient rule: 'group' lets neighbouring points learn from each other's rays (default none)")
     p.add_argument("--adapt", choices=("auto", "always"), default=None,
                    help="efficient rule: 'auto' (default) settles points that nothing occluded in their first round (a = 1 after it), "
                         "'always' adapts every point to the end")
@@ -212,14 +214,15 @@ def _check_gather_options(args: argparse.Namespace) -> None:
     check_max_candidates(args.max_candidates, "--max-candidates")
     if args.sampler == "mis-power" and args.budget != "candidates":
         raise ValueError(f"--budget {args.budget} needs a sampler with one ray per candidate; mis-power traces two (use --sampler mis)")
+    efficient_only = {"floor": "--floor", "candidate_cost": "--candidate-cost", "adapt": "--adapt", "share": "--share"}
     affinity_options = {"base": "--base", "rule": "--rule", "tol": "--tol", "levels": "--levels", "resolution": "--resolution",
-                        "round": "--round", "prior": "--prior", "floor": "--floor", "candidate_cost": "--candidate-cost", "adapt": "--adapt"}
+                        "round": "--round", "prior": "--prior", **efficient_only}
     if args.sampler != "affinity":
         _refuse_unused(args, affinity_options, f"to --sampler {args.sampler} (only to affinity)")
     elif (args.rule or "efficient") == "efficient":
         _refuse_unused(args, {"tol": "--tol", "levels": "--levels"}, "to the efficient rule (only to --rule paper)")
     else:
-        _refuse_unused(args, {"floor": "--floor", "candidate_cost": "--candidate-cost", "adapt": "--adapt"}, "to the paper rule (only to --rule efficient)")
+        _refuse_unused(args, efficient_only, "to the paper rule (only to --rule efficient)")
     if args.sampler == "affinity":
         if args.round is not None:
             check_int("--round", args.round, 1, MAX_ROUND)
@@ -247,7 +250,7 @@ def _run_gather(args: argparse.Namespace) -> int:
     fraction = 0.5 if args.mis_fraction is None else args.mis_fraction
     if args.sampler == "affinity":
         options = {"rule": args.rule, "resolution": args.resolution, "levels": args.levels, "tol": args.tol, "prior": args.prior,
-                   "round_size": args.round, "floor": args.floor, "candidate_cost": args.candidate_cost, "adapt": args.adapt}
+                   "round_size": args.round, "floor": args.floor, "candidate_cost": args.candidate_cost, "adapt": args.adapt, "share": args.share}
         sampler = AffinitySampler(make(args.base or "env", env, fraction), **{k: v for k, v in options.items() if v is not None})
     else:
         sampler = make(args.sampler, env, fraction)
