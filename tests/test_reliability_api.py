@@ -9,7 +9,7 @@ import pytest
 import torch
 import trimesh
 
-from torch_affinity import AffinitySampler, CosineSampler, EnvironmentMap, EnvironmentSampler, MixtureSampler, Scene, gather_irradiance
+from torch_affinity import AffinitySampler, CosineSampler, EnvironmentMap, EnvironmentSampler, MixtureSampler, ProductSampler, Scene, gather_irradiance
 from torch_affinity.camera import PinholeCamera
 from torch_affinity.render import render
 from torch_affinity.scene import offset_origins
@@ -142,7 +142,12 @@ def lamp_scene() -> Scene:
     return Scene.from_trimesh([quad((0.0, 0.0, 0.5), 5.0)], radiance=np.array([[2.0, 2.0, 2.0]]), threads=1)
 
 
-@pytest.mark.parametrize("make", [lambda env: EnvironmentSampler(env), lambda env: AffinitySampler(EnvironmentSampler(env))], ids=["env", "affinity-env"])
+@pytest.mark.parametrize(
+    "make",
+    [lambda env: EnvironmentSampler(env), lambda env: AffinitySampler(EnvironmentSampler(env)), lambda env: ProductSampler(env),
+     lambda env: AffinitySampler(ProductSampler(env))],
+    ids=["env", "affinity-env", "product", "affinity-product"],
+)
 def test_env_only_sampler_on_emitting_scene_is_refused(make) -> None:
     env = EnvironmentMap.constant(0.0)
     with pytest.raises(ValueError, match="emitting meshes.*'mis'"):
@@ -157,6 +162,12 @@ def test_env_sampler_is_refused_only_where_it_misses_directions() -> None:
         gather_irradiance(lamp_scene(), torch.zeros(1, 3), up(), EnvironmentSampler(EnvironmentMap(half)), 16)
     dim = EnvironmentMap.constant(1e-3)
     assert_gather_ok(gather_irradiance(lamp_scene(), torch.zeros(1, 3), up(), EnvironmentSampler(dim), 16))
+    # The product sampler follows the same rule, and its mixture with the cosine sampler is accepted.
+    with pytest.raises(ValueError, match="black pixels"):
+        gather_irradiance(lamp_scene(), torch.zeros(1, 3), up(), ProductSampler(EnvironmentMap(half)), 16)
+    assert_gather_ok(gather_irradiance(lamp_scene(), torch.zeros(1, 3), up(), ProductSampler(dim), 16))
+    mixture = MixtureSampler(ProductSampler(EnvironmentMap(half)), CosineSampler(EnvironmentMap(half)), 0.5)
+    assert_gather_ok(gather_irradiance(lamp_scene(), torch.zeros(1, 3), up(), mixture, 16))
 
 
 def test_emitter_under_black_map_with_the_mixture() -> None:
