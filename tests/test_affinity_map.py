@@ -16,6 +16,7 @@ import math
 import pytest
 import torch
 
+import torch_affinity as ta
 from torch_affinity.affinity_map import MIN_AFFINITY, AffinityMap, level_heights
 
 TOL = 1e-12
@@ -423,3 +424,42 @@ def test_extra_channels_accumulate_and_clear_with_the_map() -> None:
     m.clear(torch.tensor([1]))
     m.update(slots, wi, torch.zeros(50, dtype=torch.float64), w, extra=extra)  # slot 1 restarts from zero
     torch.testing.assert_close(m.extra[0], 2.0 * m.sum_w, rtol=1e-12, atol=0)
+
+
+def test_equal_area_rows_are_unions_of_pixel_rows_of_nearly_equal_solid_angle() -> None:
+    """Each pixel row goes to the equal-area row holding its centre: the rows are monotone, every
+    cell row is used, and its solid angle is within one pixel row of the ideal 4 pi / h."""
+    from torch_affinity.affinity_map import cell_tables
+
+    H, W, h = 256, 512, 16
+    rows, cols, nested = cell_tables([h], (H, W), equal_area=True)
+    r = rows[0]
+    assert nested == [True] and torch.equal(cols[0], torch.arange(W) * (2 * h) // W)
+    assert bool((r[1:] >= r[:-1]).all()) and torch.equal(torch.unique(r), torch.arange(h))
+    edges = torch.cos(torch.arange(H + 1, dtype=torch.float64) * (math.pi / H))
+    omega = torch.zeros(h, dtype=torch.float64).index_add_(0, r, (edges[:-1] - edges[1:]) * 2 * math.pi)
+    widest_pixel_row = float(((edges[:-1] - edges[1:]) * 2 * math.pi).max())
+    assert bool(((omega - 4 * math.pi / h).abs() <= widest_pixel_row).all())
+
+
+def test_equal_area_cells_unbiased_and_checked() -> None:
+    """The efficient rule on equal-area cells: unbiased on the sphere-cap closed form; a map whose
+    width is no multiple of 2 x resolution is refused with a clear message."""
+    import trimesh
+
+    from conftest import up_points
+    from torch_affinity.testing import assert_unbiased, detectable_relative_bias
+
+    env = ta.EnvironmentMap.constant(1.0, 16)
+    sphere = trimesh.creation.icosphere(subdivisions=6, radius=1.0)
+    sphere.apply_translation([0.0, 0.0, 1.25])
+    pos, nrm = up_points(512)
+    for base in (ta.EnvironmentSampler(env), ta.CosineSampler(env)):
+        r = ta.gather_irradiance(
+            ta.Scene.from_trimesh(sphere), pos, nrm, ta.AffinitySampler(base, cells="equal-area", resolution=8, prior=1.0), 128, seed=4
+        )
+        exact = math.pi * (1 - (1.0 / 1.25) ** 2)
+        assert detectable_relative_bias(r.irradiance[:, 0], exact) < 0.01
+        assert_unbiased(r.irradiance, exact, z_max=4.0, what=f"equal-area cells, {type(base).__name__}")
+    with pytest.raises(ValueError, match="multiple of 2 x resolution"):
+        ta.AffinitySampler(ta.EnvironmentSampler(ta.EnvironmentMap.constant(1.0, 8, 24)), cells="equal-area", resolution=8)

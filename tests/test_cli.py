@@ -116,7 +116,9 @@ def test_gather_options(example: Path, tmp_path: Path) -> None:
     check_output(load(out), 16, rays=8)
     # The product mixture takes the fraction too, alone or as the affinity sampler's base.
     for sampler, extra in (
-        ("product-mis", []), ("affinity", ["--base", "product-mis"]), ("affinity", ["--base", "product-mis", "--adapt", "always", "--share", "group"]),
+        ("product-mis", []),
+        ("affinity", ["--base", "product-mis"]),
+        ("affinity", ["--base", "product-mis", "--adapt", "always", "--share", "group", "--cells", "equal-area"]),
     ):
         argv = gather_args(example, out, sampler=sampler, rays=8) + [*extra, "--mis-fraction", "0.8"]
         assert main(argv) == 0

@@ -50,6 +50,7 @@ BAD_OPTIONS = [
     (["--rule", "paper", "--floor", "0.5"], ["--floor", "paper rule"]),
     (["--rule", "paper", "--adapt", "auto"], ["--adapt", "paper rule"]),
     (["--rule", "paper", "--share", "group"], ["--share", "paper rule"]),
+    (["--rule", "paper", "--cells", "equal-area"], ["--cells", "paper rule"]),
     (["--mis-fraction", "0.3"], ["--mis-fraction", "mis"]),
     (["--base", "mis", "--mis-fraction", "1"], ["--mis-fraction"]),
     (["--base", "product", "--mis-fraction", "0.5"], ["--mis-fraction", "product-mis"]),

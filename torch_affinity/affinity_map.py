@@ -51,6 +51,9 @@ class AffinityMap:
             updated with the two others (an acceptance rule's own statistics).
         env: the environment map whose frame (and pixels) the cells are laid over, or ``None``
             for world-frame lat-long cells.
+        equal_area: rows of nearly equal solid angle made of whole pixel rows
+            (:func:`cell_tables`) instead of lat-long rows; needs ``env``, with a width that is a
+            multiple of twice every level's height.
 
     Raises:
         ValueError: negative or non-finite ``tol``/``prior``, or bad sizes.
@@ -58,7 +61,7 @@ class AffinityMap:
 
     def __init__(
         self, n_slots: int, height: int = 16, levels: int = 5, tol: float = 1.0, prior: float = 1.0, extra_channels: int = 0,
-        env: EnvironmentMap | None = None,
+        env: EnvironmentMap | None = None, equal_area: bool = False,
     ) -> None:
         if not (math.isfinite(tol) and tol >= 0):
             raise ValueError(f"tol must be finite and >= 0, got {tol}")
@@ -78,8 +81,11 @@ class AffinityMap:
         self.epoch = torch.zeros(size, dtype=torch.int32)
         self.current = torch.ones(self.n_slots, dtype=torch.int32)  # every pixel starts empty
         self.env = env
+        self.equal_area = bool(equal_area)
+        if equal_area and (env is None or any(env.width % (2 * h) for h in self.heights)):
+            raise ValueError("equal-area cells need an environment map whose width is a multiple of twice the map resolution")
         if env is not None:
-            self.row_cells, self.col_cells, self.nested = cell_tables(self.heights, (env.height, env.width))
+            self.row_cells, self.col_cells, self.nested = cell_tables(self.heights, (env.height, env.width), equal_area)
 
     def clear(self, slots: torch.Tensor | None = None) -> None:
         """Empty the maps of ``slots`` (default all) for a new batch: one epoch increment each."""
@@ -96,8 +102,10 @@ class AffinityMap:
         out = []
         angles = None
         for k, (h, off) in enumerate(zip(self.heights, self.offsets)):
-            if self.env is not None and env_pixel is not None and self.nested[k]:
+            if self.env is not None and (env_pixel is not None or self.equal_area) and self.nested[k]:
                 W = self.env.width
+                if env_pixel is None:  # equal-area rows exist as unions of pixel rows only
+                    env_pixel = self.env.pixel_index(wi)
                 cell = self.row_cells[k][env_pixel // W] * (2 * h) + self.col_cells[k][env_pixel % W]
             else:
                 if angles is None:
@@ -161,26 +169,38 @@ class AffinityMap:
                 channel.index_add_(0, pix, values.repeat(len(self.heights)))
 
 
-def cell_tables(heights: list[int], env_shape: tuple[int, int]) -> tuple[list[torch.Tensor], list[torch.Tensor], list[bool]]:
+def cell_tables(
+    heights: list[int], env_shape: tuple[int, int], equal_area: bool = False
+) -> tuple[list[torch.Tensor], list[torch.Tensor], list[bool]]:
     """Per level, the cell row of every environment row, the cell column of every column, and
     whether the level's cells are unions of whole pixels (h divides H and 2h divides W).
 
+    With ``equal_area`` a pixel row goes to the row of an h-row cylindrical equal-area grid (rows
+    uniform in cos(theta)) that holds its centre, ``floor((1 - cos theta_i) h / 2)``: cells of
+    nearly equal solid angle that are still unions of whole pixel rows (so a one-pixel sun never
+    straddles two cells); such rows are always nested.
+
     Returns:
-        ``(rows, cols, nested)``: lists of (H,) and (W,) int64 tensors ``i h // H`` and
-        ``j 2h // W``, and of bools.
+        ``(rows, cols, nested)``: lists of (H,) and (W,) int64 tensors ``i h // H`` (or the
+        equal-area rows) and ``j 2h // W``, and of bools.
     """
     H, W = env_shape
     i, j = torch.arange(H, dtype=torch.int64), torch.arange(W, dtype=torch.int64)
-    return [i * h // H for h in heights], [j * (2 * h) // W for h in heights], [H % h == 0 and W % (2 * h) == 0 for h in heights]
+    cols = [j * (2 * h) // W for h in heights]
+    if equal_area:
+        centre = torch.cos((i.to(torch.float64) + 0.5) * (math.pi / H))
+        rows = [((1.0 - centre) * (h / 2)).long().clamp_(0, h - 1) for h in heights]
+        return rows, cols, [W % (2 * h) == 0 for h in heights]
+    return [i * h // H for h in heights], cols, [H % h == 0 and W % (2 * h) == 0 for h in heights]
 
 
 def cleared_map(
     previous: AffinityMap | None, n_slots: int, height: int, levels: int, tol: float, prior: float, extra_channels: int = 0,
-    env: EnvironmentMap | None = None,
+    env: EnvironmentMap | None = None, equal_area: bool = False,
 ) -> AffinityMap:
     """An empty map for ``n_slots`` points: ``previous`` cleared by an epoch bump when it is big
     enough (no allocation, no memset), else a new one."""
     if previous is not None and previous.n_slots >= n_slots:
         previous.clear()
         return previous
-    return AffinityMap(n_slots, height, levels, tol, prior, extra_channels, env)
+    return AffinityMap(n_slots, height, levels, tol, prior, extra_channels, env, equal_area)

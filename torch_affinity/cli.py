@@ -182,6 +182,8 @@ def _add_gather(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--prior", type=float, default=None, help="prior weight of cleared map pixels (default 1 paper, 4 efficient)")
     p.add_argument("--floor", type=float, default=None, help="efficient rule: lowest acceptance, in (0, 1] (default 0.1)")
     p.add_argument("--candidate-cost", type=float, default=None, help="efficient rule: candidate cost in traced rays (default 0.25)")
+    p.add_argument("--cells", choices=("latlong", "equal-area"), default=None,
+                   help="efficient rule: map cells, lat-long (default) or of nearly equal solid angle")
     p.add_argument("--share", choices=("none", "group"), default=None,
                    help="efficient rule: 'group' lets neighbouring points learn from each other's rays (default none)")
     p.add_argument("--adapt", choices=("auto", "always"), default=None,
@@ -214,7 +216,7 @@ def _check_gather_options(args: argparse.Namespace) -> None:
     check_max_candidates(args.max_candidates, "--max-candidates")
     if args.sampler == "mis-power" and args.budget != "candidates":
         raise ValueError(f"--budget {args.budget} needs a sampler with one ray per candidate; mis-power traces two (use --sampler mis)")
-    efficient_only = {"floor": "--floor", "candidate_cost": "--candidate-cost", "adapt": "--adapt", "share": "--share"}
+    efficient_only = {"floor": "--floor", "candidate_cost": "--candidate-cost", "adapt": "--adapt", "share": "--share", "cells": "--cells"}
     affinity_options = {"base": "--base", "rule": "--rule", "tol": "--tol", "levels": "--levels", "resolution": "--resolution",
                         "round": "--round", "prior": "--prior", **efficient_only}
     if args.sampler != "affinity":
@@ -250,7 +252,8 @@ def _run_gather(args: argparse.Namespace) -> int:
     fraction = 0.5 if args.mis_fraction is None else args.mis_fraction
     if args.sampler == "affinity":
         options = {"rule": args.rule, "resolution": args.resolution, "levels": args.levels, "tol": args.tol, "prior": args.prior,
-                   "round_size": args.round, "floor": args.floor, "candidate_cost": args.candidate_cost, "adapt": args.adapt, "share": args.share}
+                   "round_size": args.round, "floor": args.floor, "candidate_cost": args.candidate_cost, "adapt": args.adapt, "share": args.share,
+                   "cells": args.cells}
         sampler = AffinitySampler(make(args.base or "env", env, fraction), **{k: v for k, v in options.items() if v is not None})
     else:
         sampler = make(args.sampler, env, fraction)

@@ -108,7 +108,7 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
         else:
             return None
     offsets = np.cumsum([0] + [2 * h * h for h in heights[:-1]])
-    rows, cols, nested = cell_tables(heights, shape)
+    rows, cols, nested = cell_tables(heights, shape, getattr(rule, "equal_area", False) if kind == K.EFFICIENT else False)
     share = rule.share if kind == K.EFFICIENT else 0
     return _Rule(
         kind, round_size, share, params.astype(np.float64), np.array(heights, np.int64), offsets.astype(np.int64), np.array(a_min, np.float64),

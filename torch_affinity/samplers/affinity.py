@@ -163,7 +163,7 @@ class EfficiencyRule:
 
     def __init__(
         self, height: int, floor: float, candidate_cost: float, prior: float, env: EnvironmentMap | None = None, settle_after: int | None = None,
-        share: int = 0,
+        share: int = 0, equal_area: bool = False,
     ) -> None:
         from ..validation import check_float
 
@@ -175,6 +175,7 @@ class EfficiencyRule:
         self.env = env
         self.settle_after = settle_after  # None: never settle
         self.share = int(share)  # points per share group (0: each point learns alone)
+        self.equal_area = bool(equal_area)
         self.group_map: AffinityMap | None = None  # per group and cell: sum v / a, sum 1 / a
         self.share_weight = torch.zeros(0, dtype=torch.float64)
         self.map: AffinityMap | None = None  # per cell: sum u^2 / a, sum 1 / a, sum u_pred^2 / a
@@ -182,7 +183,7 @@ class EfficiencyRule:
     def start(self, n_slots: int) -> None:
         """Empty one-level maps holding ``sum u^2`` and the traced count per cell (reused across
         tiles), and zeroed per-point running sums of ``u / a``, ``u^2 / a`` and of candidates."""
-        self.map = cleared_map(self.map, n_slots, self.height, 1, 0.0, 0.0, extra_channels=1, env=self.env)
+        self.map = cleared_map(self.map, n_slots, self.height, 1, 0.0, 0.0, extra_channels=1, env=self.env, equal_area=self.equal_area)
         self.m2_predicted = torch.zeros(n_slots, dtype=torch.float64)
         self.e_sum = torch.zeros(n_slots, dtype=torch.float64)
         self.m2_sum = torch.zeros(n_slots, dtype=torch.float64)
@@ -192,7 +193,7 @@ class EfficiencyRule:
         self._round = (torch.zeros(0, dtype=torch.int64), torch.zeros(1, 0, dtype=torch.int64))  # this round's learning rays: slots, cells
         if self.share:
             groups = -(-n_slots // self.share)
-            self.group_map = cleared_map(self.group_map, groups, self.height, 1, 0.0, 0.0, env=self.env)
+            self.group_map = cleared_map(self.group_map, groups, self.height, 1, 0.0, 0.0, env=self.env, equal_area=self.equal_area)
             self.group_total = torch.zeros(groups, 2, dtype=torch.float64)
 
     def set_share_weights(self, weights: torch.Tensor) -> None:
@@ -328,6 +329,10 @@ class AffinitySampler:
             the group (:func:`~torch_affinity.spatial.share_weights`) and handed over to the point's
             own rays as they accumulate. Still unbiased (earlier rounds only). ``"efficient"`` only.
         share_size: points per share group.
+        cells: the efficient rule's cells: ``"latlong"`` (default) or ``"equal-area"`` (rows of
+            nearly equal solid angle made of whole pixel rows, none crowded at the poles; see
+            :func:`~torch_affinity.affinity_map.cell_tables`; the map's width must be a multiple of
+            ``2 * resolution``).
 
     Raises:
         ValueError: unknown rule or out-of-range parameters.
@@ -348,6 +353,7 @@ class AffinitySampler:
         adapt: str = "auto",
         share: str = "none",
         share_size: int = 16,
+        cells: str = "latlong",
     ) -> None:
         from ..validation import MAX_MAP_LEVELS, MAX_MAP_RESOLUTION, MAX_ROUND, check_choice, check_float, check_int
 
@@ -359,6 +365,7 @@ class AffinitySampler:
         adapt = check_choice("adapt", adapt, ("auto", "always"))
         share = check_choice("share", share, ("none", "group"))
         share_size = check_int("share_size", share_size, 1, 1024)
+        cells = check_choice("cells", cells, ("latlong", "equal-area"))
         round_size = check_int("round_size", round_size, 1, MAX_ROUND)
         if resolution is not None:
             resolution = check_int("resolution", resolution, 1, MAX_MAP_RESOLUTION)
@@ -372,16 +379,22 @@ class AffinitySampler:
         self.base, self.rule_name, self.round_size, self.adapt, self.share = base, rule, int(round_size), adapt, share
         self.dims, self.rays_per_candidate = base.dims, 1
         env = environment_of(base)
-        if rule == "paper" and share != "none":
-            raise ValueError("share applies to the efficient rule only")
+        if rule == "paper" and (share != "none" or cells != "latlong"):
+            raise ValueError("share and cells apply to the efficient rule only (the paper's map is a lat-long pyramid)")
         if rule == "paper":
             self.rule: AcceptanceRule = PaperRule(resolution or 16, levels or 5, tol, 1.0 if prior is None else prior, rating or luminance_ratio, env)
         else:
             if levels not in (None, 1):
                 raise ValueError(f"levels applies to the paper rule only: the efficient rule uses one map level, got levels={levels}")
             settle_after = max(self.round_size, SETTLE_CANDIDATES) if adapt == "auto" else None
+            if cells == "equal-area" and (env is None or env.width % (2 * (resolution or 32))):
+                raise ValueError(
+                    "cells='equal-area' needs a base that reports environment pixels and a map whose width is a multiple of "
+                    f"2 x resolution ({2 * (resolution or 32)}), got {'none' if env is None else env.width}"
+                )
             self.rule = EfficiencyRule(
-                resolution or 32, floor, candidate_cost, 4.0 if prior is None else prior, env, settle_after, share_size if share == "group" else 0
+                resolution or 32, floor, candidate_cost, 4.0 if prior is None else prior, env, settle_after, share_size if share == "group" else 0,
+                cells == "equal-area",
             )
         self.resolution = self.rule.height
 
