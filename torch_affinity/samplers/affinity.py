@@ -267,8 +267,8 @@ class EfficiencyRule:
 
     def count(self, slots: torch.Tensor, candidates: torch.Tensor) -> None:
         """Add the round's counted candidates (A,) of points ``slots`` (A,), and settle the points
-        that reach ``settle_after`` candidates without a dimmed ray, or whose map then accepts
-        (a = 1) every cell of the round's rays: a = 1 for them from then on."""
+        that reach ``settle_after`` candidates without a dimmed ray, or with every ray of the
+        round in a cell holding all of their predicted second moment: a = 1 for them from then on."""
         before = self.n[slots].clone()
         self.n[slots] += candidates.to(torch.float64)
         round_slots, round_pixels = self._round
@@ -316,12 +316,14 @@ class AffinitySampler:
             :func:`luminance_ratio`.
         floor: lowest acceptance of the ``"efficient"`` rule.
         candidate_cost: cost of a candidate relative to a traced ray (``"efficient"`` only).
-        adapt: ``"auto"`` (default): with the ``"efficient"`` rule, a point none of whose rays
-            returned less than the base predicted (nothing occluded them) in its first rounds (at
-            least :data:`SETTLE_CANDIDATES` candidates) *settles*: it keeps a = 1 for the rest of its candidates and pays no map cost, and a
-            group of points that have all settled runs in the base sampler's rounds. The decision
-            depends on earlier rounds only, so the estimate stays unbiased. ``"always"``: every
-            point adapts to the end (the ``"paper"`` rule always does).
+        adapt: ``"auto"`` (default): with the ``"efficient"`` rule, a point *settles* after its
+            first :data:`SETTLE_CANDIDATES` candidates (or its first round, if larger) when none of
+            its rays returned less than the base predicted (nothing occluded them), or when all of
+            that round's rays fell in one cell holding all of its predicted light (a one-pixel sun):
+            it keeps a = 1 for the rest of its candidates and pays no map cost, and a group of
+            points that have all settled runs in the base sampler's rounds. The decision depends
+            on earlier rounds only, so the estimate stays unbiased. ``"always"``: every point
+            adapts to the end (the ``"paper"`` rule always does).
         share: ``"none"`` (default): every point learns from its own rays; ``"group"``: points are
             ordered spatially (:func:`~torch_affinity.spatial.spatial_order`) and cut into groups of
             ``share_size``; the acceptance of a point in a round also uses its group's rays of the
