@@ -118,11 +118,10 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
 
 def _product_arrays(sampler: ProductSampler | None, normals: torch.Tensor) -> tuple[np.ndarray, ...]:
     """The product tables as :func:`~torch_affinity.native.kernels.draw_round` takes them, after
-    every point's normal bin (from the sampler itself: the same bins as the torch engine); empty
-    arrays, never read, without a product sampler."""
-    if sampler is None:
-        f, i32, i64 = np.zeros(2), np.zeros(2, np.int32), np.zeros(2, np.int64)
-        return (np.zeros(normals.shape[0], np.int64), np.zeros(9, np.int64), *((f, i32) * 4), i64, i64, f, i64, f)
+    every point's normal bin (from the sampler itself: the same bins as the torch engine); Nones
+    without a product sampler."""
+    if sampler is None:  # None: the kernels are compiled without the product sampler's branches
+        return (None,) * 15
     t = sampler.tables
     tables = (t.coarse_rows, t.coarse_cols, t.fine_rows, t.fine_cols)
     shape = np.array([t.bins, t.cell_rows, t.cell_cols, t.fine_rows.bins, t.fine_cols.bins, *(x.buckets for x in tables)], np.int64)
@@ -349,6 +348,9 @@ def run(
         stats[:] = 0.0
         ws.gcurrent += 1.0  # empty group maps
         ws.gtot[:] = 0.0
+        # Without shared learning the kernels get Nones (compiled without its branches).
+        shared = (share, share_np, ws.gcells, ws.gtot, ws.gcurrent) if share else (0, None, None, None, None)
+        shared_maps = (share, ws.gcells, ws.gtot, ws.gcurrent) if share else (0, None, None, None)
         active = np.ones(G, np.bool_)
         still = G
         clock = [0.0, 0.0, 0.0]
@@ -363,7 +365,7 @@ def run(
                 marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
                 product, *prod,
                 rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
-                share, share_np, ws.gcells, ws.gtot, ws.gcurrent,
+                *shared,
                 ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
             )
             if n < 0:
@@ -376,7 +378,7 @@ def run(
                 ws.ray_slot, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
                 sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, done,
                 rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.row_terms, rule.col_cells, rule.nested, R,
-                ws.traced_here, ws.check, share, ws.gcells, ws.gtot, ws.gcurrent,
+                ws.traced_here, ws.check, *shared_maps,
             )
             if still < 0:
                 raise ValueError("ratings must be finite and non-negative")

@@ -378,7 +378,8 @@ def draw_round(
         samp_kind, fraction, marginal .. col_sin: the base sampler (its tables, float64/int32;
             col_cos, col_sin: (W,) float64 cos and sin of every column's first phi).
         product .. pixel_ratio: whether the map technique (:data:`ENV`, or the environment half of
-            :data:`MIXTURE`) is the product sampler instead, and its tables
+            :data:`MIXTURE`) is the product sampler instead, and its tables (``point_bin`` ..
+            ``pixel_ratio`` all None otherwise: Numba then compiles a version without them)
             (``samplers.product.ProductTables``; ps: (9,) int64 N, Hc, Wc, bh, bw and the guide
             sizes of the coarse-row, coarse-column, fine-row and fine-column tables; point_bin:
             (P,) int64 every point's normal bin).
@@ -396,7 +397,8 @@ def draw_round(
             (levels,) bool whether a level's cells are unions of pixels
             (``affinity_map.cell_tables``).
         share, share_w, gcells, gtot, gcurrent: shared learning of the efficient rule
-            (``samplers.affinity.EfficiencyRule``): points per share group S (0: none), (P,)
+            (``samplers.affinity.EfficiencyRule``), all None without it (Numba then compiles a
+            version without its branches): points per share group S, (P,)
             float64 every point's weight lambda of its group's evidence, the groups' maps
             ((G / S) * pixels, 3) float64 records (epoch, ``sum v / a``, ``sum 1 / a`` of the
             visibility v of their points' rays), (G / S, 2) float64 the groups' totals of the
@@ -432,7 +434,9 @@ def draw_round(
         nx, ny, nz = normals[p, 0], normals[p, 1], normals[p, 2]
         ox, oy, oz = origins[p, 0], origins[p, 1], origins[p, 2]
         start = done[p]
-        b = point_bin[p] if product else 0
+        b = 0
+        if ps is not None:
+            b = point_bin[p]
         # Per-point numbers: Halton shifts (dims 0, 1) or random-stream point hashes.
         pid = ids[p]  # the point's own id: its numbers do not depend on the order of the gather
         h0 = hash32(pid ^ keys[0])
@@ -450,7 +454,7 @@ def draw_round(
         if rule_kind == EFFICIENT:
             scale, prior_m2, inv_pred = efficient_terms(stats, g, cost, prior)
             # The group's evidence: its mean visibility, and the point's weight of it.
-            if share > 0:
+            if gcells is not None:
                 sg = g // share
                 lam = share_w[p]
                 if lam > 0 and gtot[sg, 1] > 0 and gtot[sg, 0] > 0:
@@ -463,8 +467,9 @@ def draw_round(
             # a >= scale sqrt(f_min prior_m2 / (total + prior)): when that is >= 1 every
             # acceptance of the round is exactly 1 (no map lookup needed).
             f_min = 1.0
-            if lam > 0:
-                f_min = SHARE_KAPPA / (lam * gtot[sg, 1] + SHARE_KAPPA) * (1.0 - 1e-9)
+            if gcells is not None:
+                if lam > 0:
+                    f_min = SHARE_KAPPA / (lam * gtot[sg, 1] + SHARE_KAPPA) * (1.0 - 1e-9)
             if scale > 0 and scale * math.sqrt(f_min * prior_m2 / (stats[g, 4] + prior)) >= 1.0:
                 scale = 0.0
             if stats[g, SETTLED] > 0:  # settled: it no longer adapts (a = 1)
@@ -491,7 +496,7 @@ def draw_round(
                 u1 = hash_unit(h1, c)
             # Base sample; (er, ec) is the environment pixel of the direction.
             if samp_kind == ENV:
-                if product:
+                if ps is not None:
                     x, y, z, er, ec, pdf = sample_product(
                         u0, u1, b, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_ratio,
                         cos_edges, H, W, R, identity, col_cos, col_sin, step,
@@ -509,7 +514,7 @@ def draw_round(
                 if u0 < fraction:
                     v0 = u0 / (fraction if fraction > 1e-300 else 1e-300)
                     v0 = clamp(v0, 0.0, MIX_TOP)
-                    if product:
+                    if ps is not None:
                         x, y, z, er, ec, pa = sample_product(
                             v0, u1, b, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_ratio,
                             cos_edges, H, W, R, identity, col_cos, col_sin, step,
@@ -525,7 +530,7 @@ def draw_round(
                     v0 = clamp(v0, 0.0, MIX_TOP)
                     x, y, z, lz = sample_cosine(v0, u1, nx, ny, nz)
                     er, ec = env_pixel(x, y, z, R, H, W)
-                    if product:
+                    if ps is not None:
                         pa = product_pdf(b, er * W + ec, ps, cr_cdf, cc_cdf, bin_total, pixel_cell, pixel_ratio)
                     else:
                         pa = pixel_pdf[er * W + ec]
@@ -548,8 +553,9 @@ def draw_round(
                     else:
                         q = g * pixels_per_slot + row_terms[0, er] + col_cells[0, ec]
                     pm2 = prior_m2
-                    if lam > 0:
-                        pm2 = prior_m2 * group_factor(gcells, sg * pixels_per_slot + q - g * pixels_per_slot, gcurrent[sg], vbar, lam)
+                    if gcells is not None:
+                        if lam > 0:
+                            pm2 = prior_m2 * group_factor(gcells, sg * pixels_per_slot + q - g * pixels_per_slot, gcurrent[sg], vbar, lam)
                     a = efficient_acceptance(cells, q, current[g], scale, pm2, inv_pred, prior, floor_)
             elif rule_kind == PAPER:
                 for level in range(levels):
@@ -732,7 +738,7 @@ def update_round(
             cells[q, 1] += uu * inv_a
             cells[q, 2] += inv_a
             cells[q, 3] += u_pred * u_pred * inv_a
-            if share > 0:  # the ray's visibility, into its group's map
+            if gcells is not None:  # the ray's visibility, into its group's map
                 sg = g // share
                 qg = sg * pixels_per_slot + q - g * pixels_per_slot
                 v = got / want if want > 0 else (1.0 if got > 0 else 0.0)
@@ -751,9 +757,11 @@ def update_round(
             stats[g, 3] += u_pred * u_pred / a
             stats[g, 4] += inv_a
     # Candidates counted but not traced: value 0, d = -shift.
+    checking = 0
     for g in range(G):
         p = points[g]
         c = counted[g]
+        check[g] = 0
         if c == 0:
             continue
         zeros = c - traced_here[g]
@@ -767,10 +775,10 @@ def update_round(
         n_traced[p] += traced_here[g]
         if rule_kind == EFFICIENT:
             stats[g, 0] += c
-            check[g] = 0
             if settle_after >= 0 and stats[g, SETTLED] == 0 and stats[g, 0] >= settle_after and stats[g, 0] - c < settle_after:
                 check[g] = 1
-    if rule_kind == EFFICIENT and settle_after >= 0:
+                checking += 1
+    if checking > 0:
         # The settle check, once, at the round in which a point reaches ``settle_after``
         # candidates: it settles if no ray was dimmed, or if every ray of the round fell in a cell
         # holding all of the point's predicted second moment (its acceptance is 1 whatever the
