@@ -48,6 +48,7 @@ def samplers(env: ta.EnvironmentMap, candidate_cost: float, product_fraction: fl
         "affinity(product-mis)": ta.AffinitySampler(product_mis, candidate_cost=candidate_cost),
         "affinity(env) group": ta.AffinitySampler(env_s, candidate_cost=candidate_cost, share="group", share_size=share_size),
         "affinity(env) equal-area": ta.AffinitySampler(env_s, candidate_cost=candidate_cost, cells="equal-area"),
+        "affinity(env) pilot": ta.AffinitySampler(env_s, candidate_cost=candidate_cost, share="pilot", share_size=share_size),
         "affinity(mis) group": ta.AffinitySampler(mis, candidate_cost=candidate_cost, share="group", share_size=share_size),
         "affinity(product) group": ta.AffinitySampler(product, candidate_cost=candidate_cost, share="group", share_size=share_size),
     }
@@ -56,6 +57,7 @@ def samplers(env: ta.EnvironmentMap, candidate_cost: float, product_fraction: fl
 BASE_OF = {
     "affinity(env)": "env", "affinity(mis)": "mis", "paper(env)": "env", "affinity(product)": "product", "affinity(product-mis)": "product-mis",
     "affinity(env) group": "env", "affinity(mis) group": "mis", "affinity(product) group": "product", "affinity(env) equal-area": "env",
+    "affinity(env) pilot": "env",
 }
 """Each adaptive sampler and its base (ratios at equal time and at equal traced rays)."""
 

@@ -117,7 +117,7 @@ def test_gather_options(example: Path, tmp_path: Path) -> None:
     # The product mixture takes the fraction too, alone or as the affinity sampler's base.
     for sampler, extra in (
         ("product-mis", []),
-        ("affinity", ["--base", "product-mis"]),
+        ("affinity", ["--base", "product-mis", "--share", "pilot"]),
         ("affinity", ["--base", "product-mis", "--adapt", "always", "--share", "group", "--cells", "equal-area"]),
     ):
         argv = gather_args(example, out, sampler=sampler, rays=8) + [*extra, "--mis-fraction", "0.8"]

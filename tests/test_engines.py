@@ -42,6 +42,7 @@ def samplers(env: ta.EnvironmentMap) -> dict:
         "product+cosine": lambda: ta.MixtureSampler(ta.ProductSampler(env), cos_s, 0.7),
         "efficient(product)": lambda: ta.AffinitySampler(ta.ProductSampler(env)),
         "efficient(env) group": lambda: ta.AffinitySampler(ta.EnvironmentSampler(env), share="group", share_size=8),
+        "efficient(product) pilot": lambda: ta.AffinitySampler(ta.ProductSampler(env), share="pilot", share_size=8, pilot_candidates=12),
         "efficient(env) equal-area": lambda: ta.AffinitySampler(ta.EnvironmentSampler(env), cells="equal-area", resolution=8),
         "efficient(mis) equal-area group": lambda: ta.AffinitySampler(ta.MixtureSampler(env_s, cos_s, 0.5), cells="equal-area", share="group", resolution=4),
         "efficient(mis) group": lambda: ta.AffinitySampler(ta.MixtureSampler(env_s, cos_s, 0.5), share="group", resolution=8, prior=1.0),

@@ -18,6 +18,7 @@ import trimesh
 
 import torch_affinity as ta
 from conftest import up_points
+from torch_affinity.samplers.affinity import SHARE_PILOT_SEED
 from torch_affinity.scenes import window_room
 from torch_affinity.spatial import share_weights, spatial_order
 from torch_affinity.testing import assert_unbiased, detectable_relative_bias
@@ -45,20 +46,23 @@ def bases(env: ta.EnvironmentMap) -> dict:
 SHARED = dict(share="group", share_size=16, resolution=8, prior=1.0)  # coarse cells, light prior: real rejection
 
 
+@pytest.mark.parametrize("share", ["group", "pilot"])
 @pytest.mark.parametrize("base", ["env", "mis", "product", "cosine"])
-def test_sphere_cap_unbiased_with_sharing(base: str) -> None:
+def test_sphere_cap_unbiased_with_sharing(base: str, share: str) -> None:
     """A sphere hides a cone above the points: E = pi L (1 - (R / d)^2)."""
     env = ta.EnvironmentMap.constant(1.0, 16)
     P, M = 512, 128
     pos, nrm = up_points(P)
     # (All at the origin, where the closed form holds: the groups share everything.)
-    sampler = ta.AffinitySampler(bases(env)[base], **SHARED)
+    sampler = ta.AffinitySampler(bases(env)[base], **{**SHARED, "share": share})
     r = ta.gather_irradiance(sphere_cap_scene(), pos, nrm, sampler, M, seed=7)
     exact = math.pi * (1 - (R_CAP / D_CAP) ** 2)
     assert detectable_relative_bias(r.irradiance[:, 0], exact) < 0.01
-    assert_unbiased(r.irradiance, exact, z_max=4.0, what=f"sphere cap, shared, {base}")
+    assert_unbiased(r.irradiance, exact, z_max=4.0, what=f"sphere cap, {share}, {base}")
     plain = ta.gather_irradiance(sphere_cap_scene(), pos, nrm, bases(env)[base], M, seed=7)
-    assert r.traced.sum() < 0.95 * plain.traced.sum()  # the roulette really rejected (into the sphere)
+    pilot = 16 if share == "pilot" else 0  # a pilot's rays are counted as traced, not as candidates
+    assert r.candidates.sum() == P * M
+    assert r.traced.sum() - pilot * P * (plain.traced.sum() / plain.candidates.sum()) < 0.95 * plain.traced.sum()  # real rejection
 
 
 def thin_wall() -> tuple[ta.Scene, ta.EnvironmentMap, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -87,19 +91,20 @@ def thin_wall() -> tuple[ta.Scene, ta.EnvironmentMap, torch.Tensor, torch.Tensor
     return ta.Scene.from_trimesh(wall), env, pos, nrm, exact
 
 
+@pytest.mark.parametrize("share", ["group", "pilot"])
 @pytest.mark.parametrize("base", ["env", "mis", "product"])
-def test_thin_wall_neighbours_with_opposite_visibility(base: str) -> None:
+def test_thin_wall_neighbours_with_opposite_visibility(base: str, share: str) -> None:
     """Built to tempt a biased implementation: a group mixes points on both sides of the wall, so
     each side's acceptance is steered by rays of the other; each side must still be unbiased."""
     scene, env, pos, nrm, exact = thin_wall()
     order = spatial_order(pos, nrm)
     sides = (pos[order, 0] > 0).reshape(-1, 16)
     assert bool((sides.any(1) & ~sides.all(1)).any())  # some share group really holds both sides
-    r = ta.gather_irradiance(scene, pos, nrm, ta.AffinitySampler(bases(env)[base], **SHARED), 1024, seed=3)
+    r = ta.gather_irradiance(scene, pos, nrm, ta.AffinitySampler(bases(env)[base], **{**SHARED, "share": share}), 1024, seed=3)
     for name, mask in (("bright side", pos[:, 0] > 0), ("dim side", pos[:, 0] < 0)):
         err = r.irradiance[mask, 0] - exact[mask]
         assert detectable_relative_bias(r.irradiance[mask, 0], float(exact[mask][0])) < 0.01
-        assert_unbiased(err, 0.0, z_max=4.0, what=f"thin wall, {name}, {base}")
+        assert_unbiased(err, 0.0, z_max=4.0, what=f"thin wall, {name}, {base}, {share}")
 
 
 def test_grouping_changes_only_the_variance() -> None:
@@ -163,7 +168,26 @@ def test_sharing_is_refused_for_the_paper_rule() -> None:
     with pytest.raises(ValueError, match="efficient rule"):
         ta.AffinitySampler(ta.EnvironmentSampler(env), rule="paper", share="group")
     with pytest.raises(ValueError, match="share"):
-        ta.AffinitySampler(ta.EnvironmentSampler(env), share="pilot")
+        ta.AffinitySampler(ta.EnvironmentSampler(env), share="cache")
+    with pytest.raises(ValueError, match="pilot_candidates"):
+        ta.AffinitySampler(ta.EnvironmentSampler(env), share="pilot", pilot_candidates=0)
+
+
+def test_pilot_rays_teach_the_group_and_are_counted() -> None:
+    """The pilot's rays are traced (counted in ``traced``), not candidates, and fill the groups'
+    maps before the first round: in the window room the first round already rejects walls, so
+    the main pass traces fewer rays than with groups alone."""
+    built = window_room(points_per_side=16)
+    scene = built.scene()
+    make = lambda share: ta.AffinitySampler(ta.EnvironmentSampler(built.env), share=share)  # noqa: E731
+    group = ta.gather_irradiance(scene, built.positions, built.normals, make("group"), 64, seed=1)
+    pilot = ta.gather_irradiance(scene, built.positions, built.normals, make("pilot"), 64, seed=1)
+    assert torch.equal(pilot.candidates, group.candidates)
+    # The pilot draws the base sampler's first 16 candidates of the seed seed ^ SHARE_PILOT_SEED.
+    alone = ta.gather_irradiance(scene, built.positions, built.normals, ta.EnvironmentSampler(built.env), 16, seed=1 ^ SHARE_PILOT_SEED)
+    main = pilot.traced - alone.traced  # the main pass's rays, per point
+    assert bool((main >= 0).all()) and bool((main <= pilot.candidates).all())
+    assert main.sum() < group.traced.sum()
 
 
 def test_two_window_room_lamp_and_windows() -> None:

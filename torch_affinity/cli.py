@@ -184,8 +184,9 @@ def _add_gather(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--candidate-cost", type=float, default=None, help="efficient rule: candidate cost in traced rays (default 0.25)")
     p.add_argument("--cells", choices=("latlong", "equal-area"), default=None,
                    help="efficient rule: map cells, lat-long (default) or of nearly equal solid angle")
-    p.add_argument("--share", choices=("none", "group"), default=None,
-                   help="efficient rule: 'group' lets neighbouring points learn from each other's rays (default none)")
+    p.add_argument("--share", choices=("none", "group", "pilot"), default=None,
+                   help="efficient rule: 'group' lets neighbouring points learn from each other's rays, 'pilot' adds a pilot pass "
+                        "of 16 candidates a point that fills the groups' maps first (default none)")
     p.add_argument("--adapt", choices=("auto", "always"), default=None,
                    help="efficient rule: 'auto' (default) settles points that nothing occluded in their first round (a = 1 after it), "
                         "'always' adapts every point to the end")

@@ -20,8 +20,9 @@ import torch
 
 from .envmap import luminance
 from .estimator import PROGRESS_CANDIDATES, GatherResult, Moments, progress_bar, shade, traced_directions, traced_origins, traced_rays
-from .samplers.affinity import AffinitySampler
+from .samplers.affinity import SHARE_PILOT_SEED, AffinitySampler
 from .samplers.base import DirectionSampler, Feedback
+from .samplers.record import DirectionSample
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
 from .sequences import make_sequence
 from .validation import MAX_ROUND, MEMORY_LIMIT
@@ -69,6 +70,27 @@ def gather_tiles(
                 bar.update(R * m)
     mean, var = moments.mean_and_variance()
     return GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time)
+
+
+def _pilot(
+    scene: Scene | None, normals: torch.Tensor, origins: torch.Tensor, sampler: AffinitySampler, rows: torch.Tensor, ids: torch.Tensor | None,
+    sequence: str, seed: int, count: int,
+) -> torch.Tensor:
+    """A pilot for the tile ``rows`` (share="pilot"): ``count`` candidates a point of the base
+    sampler from an independent stream, traced; their visibility fills the groups' maps only.
+    Returns the rays (R,) int64 it traced per point."""
+    R = len(rows)
+    pid = rows if ids is None else ids[rows]
+    u = make_sequence(sequence, sampler.dims, seed ^ SHARE_PILOT_SEED).sample(pid, torch.zeros(R, dtype=torch.int64), count).reshape(-1, sampler.dims)
+    rec = sampler.base.sample(u, normals[rows, None].expand(R, count, 3).reshape(-1, 3))
+    slots = torch.arange(R).repeat_interleave(count)
+    weight = torch.where(rec.weight > 0, rec.weight, 0.0)
+    idx, counts = traced_rays(weight, R)
+    L, w = shade(scene, idx, traced_origins(origins[rows], counts), traced_directions(rec.wi, idx), rec.Le, weight)
+    kept = DirectionSample(rec.wi[idx], rec.pdf[idx], rec.weight[idx], rec.Le[idx], None if rec.pixel is None else rec.pixel[idx])
+    pixels = sampler.rule.pixels(slots[idx], kept)
+    sampler.rule.observe_pilot(slots[idx], pixels, L[idx] * (w[idx] > 0)[:, None], rec.Le[idx])
+    return counts
 
 
 def gather_rounds(
@@ -151,6 +173,9 @@ def gather_rounds(
                 rule.start(R)
                 if share:
                     rule.set_share_weights(share_weight[rows])
+            pilot_traced = 0
+            if rule is not None and share and rule.pilot:
+                pilot_traced = _pilot(scene, normals, origins, sampler, rows, ids, sequence, seed, rule.pilot)
             done = torch.zeros(R, dtype=torch.int64)
             n_traced = torch.zeros(R, dtype=torch.int64)
             goal, limit = target[rows], cap[rows]
@@ -196,6 +221,6 @@ def gather_rounds(
                     still = (n_traced[active] < goal[active]) & (done[active] < limit[active])
                 active = active[still]
                 bar.update(int(counted.sum()) if budget == "candidates" else int(counts.sum()))
-            traced[rows] = n_traced
+            traced[rows] = n_traced + pilot_traced  # the pilot's rays were traced too
     mean, var = moments.mean_and_variance()
     return GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time)

@@ -23,7 +23,7 @@ import torch
 
 from ..affinity_map import cell_tables, level_heights
 from ..envmap import EnvironmentMap
-from ..samplers.affinity import AffinitySampler, EfficiencyRule, PaperRule, luminance_ratio
+from ..samplers.affinity import SHARE_PILOT_SEED, AffinitySampler, EfficiencyRule, PaperRule, luminance_ratio
 from ..samplers.base import DirectionSampler
 from ..samplers.cosine import CosineSampler
 from ..samplers.environment import EnvironmentSampler
@@ -59,6 +59,7 @@ class _Rule:
     kind: int
     round_size: int | None
     share: int  # points per share group (0: none)
+    pilot: int  # pilot candidates per point (share="pilot"; 0: none)
     params: np.ndarray  # (5,) prior, tol, floor, cost, settle_after (negative: never)
     heights: np.ndarray  # (levels,) int64
     offsets: np.ndarray  # (levels,) int64
@@ -110,8 +111,9 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
     offsets = np.cumsum([0] + [2 * h * h for h in heights[:-1]])
     rows, cols, nested = cell_tables(heights, shape, getattr(rule, "equal_area", False) if kind == K.EFFICIENT else False)
     share = rule.share if kind == K.EFFICIENT else 0
+    pilot = rule.pilot if kind == K.EFFICIENT else 0
     return _Rule(
-        kind, round_size, share, params.astype(np.float64), np.array(heights, np.int64), offsets.astype(np.int64), np.array(a_min, np.float64),
+        kind, round_size, share, pilot, params.astype(np.float64), np.array(heights, np.int64), offsets.astype(np.int64), np.array(a_min, np.float64),
         np.stack([o + r.numpy() * (2 * h) for o, r, h in zip(offsets, rows, heights)]), torch.stack(cols).numpy(), np.array(nested, np.bool_),
     )
 
@@ -225,6 +227,13 @@ class NativeSums:
     traced: np.ndarray  # (P,) int64
 
 
+def _with_pilot_rays(sums: NativeSums, pilot_traced: np.ndarray | None) -> NativeSums:
+    """The sums with the pilot's traced rays counted in ``traced`` (they were traced for the gather)."""
+    if pilot_traced is not None:
+        sums.traced += pilot_traced
+    return sums
+
+
 def run(
     scene: Scene | None,
     normals: torch.Tensor,
@@ -319,6 +328,16 @@ def run(
     ids_np = np.arange(P, dtype=np.int64) if ids is None else np.ascontiguousarray(ids.numpy(), np.int64)
     # Rounds of a group whose points have all settled (the efficient rule): the base's.
     settled_round = max(round_size, free_round(group, most)) if rule.params[4] >= 0 else round_size
+    # A pilot (share="pilot"): every point's first pilot_k candidates of an independent stream,
+    # traced before its group's rounds; they only fill the group's map (their sums are scratch).
+    pilot_k = rule.pilot if share else 0
+    if pilot_k:
+        pilot_seed = seed ^ SHARE_PILOT_SEED
+        pilot_keys = np.array(
+            [stream_key(pilot_seed, stream, 0), stream_key(pilot_seed, stream, 1), stream_key(pilot_seed, ROULETTE_STREAM + 1, 0)], np.int64
+        )
+        pilot_goal, pilot_done = np.full(P, pilot_k, np.int64), np.zeros(P, np.int64)
+        scratch = NativeSums(np.zeros(P, np.int64), np.zeros((P, 3)), np.zeros((P, 3)), np.zeros((P, 3)), np.zeros(P, np.int64))
     budget = K.TRACED if traced_budget else K.CANDIDATES
 
     if scene is None:
@@ -334,12 +353,13 @@ def run(
 
     local = threading.local()
     lock = threading.Lock()
-    no_hit = np.full(group * settled_round, -1, np.int32)
+    buffer_round = max(settled_round, pilot_k)
+    no_hit = np.full(group * buffer_round, -1, np.int32)
 
     def run_group(g0: int) -> int:
         ws = getattr(local, "ws", None)
         if ws is None:
-            ws = local.ws = _Workspace(group, pixels, group * settled_round, share)
+            ws = local.ws = _Workspace(group, pixels, group * buffer_round, share)
         points = np.arange(g0, min(P, g0 + group), dtype=np.int64)
         G = len(points)
         current = ws.current[:G]
@@ -351,6 +371,27 @@ def run(
         # Without shared learning the kernels get Nones (compiled without its branches).
         shared = (share, share_np, ws.gcells, ws.gtot, ws.gcurrent) if share else (0, None, None, None, None)
         shared_maps = (share, ws.gcells, ws.gtot, ws.gcurrent) if share else (0, None, None, None)
+        if pilot_k:
+            pilot_stats = np.zeros((G, 7), np.float64)
+            pilot_stats[:, K.SETTLED] = 1.0  # a = 1 for the pilot's candidates
+            ones = np.ones(G, np.bool_)
+            n = K.draw_round(
+                points, ones, pilot_k, K.CANDIDATES, pilot_goal, pilot_goal, pilot_done, scratch.traced, normals_np, origins_np, ids_np,
+                seq_kind, pilot_keys, halton_table, base.kind, base.fraction,
+                marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
+                product, *prod,
+                rule.kind, current, ws.cells, pilot_stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
+                *shared,
+                ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
+            )
+            hit = trace(ws.ray_o[:n], ws.ray_d[:n]) if (trace is not None and n) else no_hit[:n]
+            K.update_round(
+                points, ones, K.CANDIDATES, pilot_goal, pilot_goal, n, hit, emissive, face_radiance,
+                ws.ray_slot, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
+                scratch.count, scratch.shift, scratch.sum1, scratch.sum2, scratch.traced, pilot_done,
+                rule.kind, current, ws.cells, pilot_stats, rule.params, rule.heights, rule.offsets, rule.row_terms, rule.col_cells, rule.nested, R,
+                ws.traced_here, ws.check, *shared_maps, True,
+            )
         active = np.ones(G, np.bool_)
         still = G
         clock = [0.0, 0.0, 0.0]
@@ -378,7 +419,7 @@ def run(
                 ws.ray_slot, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
                 sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, done,
                 rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.row_terms, rule.col_cells, rule.nested, R,
-                ws.traced_here, ws.check, *shared_maps,
+                ws.traced_here, ws.check, *shared_maps, False,
             )
             if still < 0:
                 raise ValueError("ratings must be finite and non-negative")
@@ -402,7 +443,7 @@ def run(
     if threads == 1 or len(starts) == 1:
         for g0 in starts:
             run_group(g0)
-        return sums
+        return _with_pilot_rays(sums, scratch.traced if pilot_k else None)
     with ThreadPoolExecutor(min(threads, len(starts))) as pool:
         futures = [pool.submit(run_group, g0) for g0 in starts]
         try:
@@ -413,4 +454,4 @@ def run(
             for future in futures:
                 future.cancel()
             raise
-    return sums
+    return _with_pilot_rays(sums, scratch.traced if pilot_k else None)

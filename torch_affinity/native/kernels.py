@@ -346,6 +346,19 @@ def group_factor(gcells, qg, epoch, vbar, lam):
 
 
 @_inline
+def add_to_group(gcells, gtot, gcurrent, sg, qg, v, w):
+    """Add a ray's visibility ``v`` with weight ``w`` to record ``qg`` of group ``sg``'s map and to its totals."""
+    if gcells[qg, 0] != gcurrent[sg]:
+        gcells[qg, 1] = 0.0
+        gcells[qg, 2] = 0.0
+        gcells[qg, 0] = gcurrent[sg]
+    gcells[qg, 1] += v * w
+    gcells[qg, 2] += w
+    gtot[sg, 0] += v * w
+    gtot[sg, 1] += w
+
+
+@_inline
 def luminance(r, g, b):
     return r * LUM_R + g * LUM_G + b * LUM_B
 
@@ -613,7 +626,7 @@ def update_round(
     ray_slot, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
     count, shift, sum1, sum2, n_traced, done,
     rule_kind, current, cells, stats, rule_f, heights, offsets, row_terms, col_cells, nested, R, traced_buffer, check,
-    share, gcells, gtot, gcurrent,
+    share, gcells, gtot, gcurrent, pilot,
 ):
     """Fold one round's trace into the moments, the traced counts and the rule's state.
 
@@ -627,7 +640,8 @@ def update_round(
         n_traced, done: (P,) int64 totals, advanced here.
         rule_kind .. nested: the rule's state, as in :func:`draw_round`; R: (9,) float64
             the map-to-world rotation; traced_buffer, check: (G,) int64 scratch; share .. gcurrent:
-            the groups' shared maps, as in :func:`draw_round`.
+            the groups' shared maps, as in :func:`draw_round`; pilot: the rays are a pilot's,
+            which only add their visibility to the groups' maps (the sums given are scratch).
 
     Returns:
         The slots still active, or -1 when a rating is negative or not finite.
@@ -718,17 +732,23 @@ def update_round(
                 cells[q, 1] += rating * inv_a
                 cells[q, 2] += inv_a
         else:
-            if stats[g, SETTLED] > 0:
+            if not pilot and stats[g, SETTLED] > 0:
+                continue
+            if fine_levels:
+                q = map_pixel(g, 0, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
+            else:
+                q = g * pixels_per_slot + row_terms[0, er] + col_cells[0, ec]
+            if gcells is not None:  # the ray's visibility, into its group's map
+                sg = g // share
+                v = got / want if want > 0 else (1.0 if got > 0 else 0.0)
+                add_to_group(gcells, gtot, gcurrent, sg, sg * pixels_per_slot + q - g * pixels_per_slot, v if v < 1.0 else 1.0, inv_a)
+            if pilot:  # a pilot ray teaches the group only
                 continue
             if got < want:
                 stats[g, DIMMED] += 1.0
             bw = ray_bw[r]
             u = got * bw
             u_pred = want * bw
-            if fine_levels:
-                q = map_pixel(g, 0, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
-            else:
-                q = g * pixels_per_slot + row_terms[0, er] + col_cells[0, ec]
             if cells[q, 0] != current[g]:
                 cells[q, 1] = 0.0
                 cells[q, 2] = 0.0
@@ -738,20 +758,6 @@ def update_round(
             cells[q, 1] += uu * inv_a
             cells[q, 2] += inv_a
             cells[q, 3] += u_pred * u_pred * inv_a
-            if gcells is not None:  # the ray's visibility, into its group's map
-                sg = g // share
-                qg = sg * pixels_per_slot + q - g * pixels_per_slot
-                v = got / want if want > 0 else (1.0 if got > 0 else 0.0)
-                if v > 1.0:
-                    v = 1.0
-                if gcells[qg, 0] != gcurrent[sg]:
-                    gcells[qg, 1] = 0.0
-                    gcells[qg, 2] = 0.0
-                    gcells[qg, 0] = gcurrent[sg]
-                gcells[qg, 1] += v * inv_a
-                gcells[qg, 2] += inv_a
-                gtot[sg, 0] += v * inv_a
-                gtot[sg, 1] += inv_a
             stats[g, 1] += u / a
             stats[g, 2] += uu / a
             stats[g, 3] += u_pred * u_pred / a

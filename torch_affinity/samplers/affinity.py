@@ -146,6 +146,9 @@ def _efficient_acceptance(
     return torch.where(k > 0, a, 1.0)
 
 
+SHARE_PILOT_SEED = 0x27D4EB2F
+"""Mixed into the seed of a pilot's numbers (``share="pilot"``): independent of the gather's."""
+
 SHARE_KAPPA = 1.0
 """Pseudo-rays of the group's mean visibility in every cell of its map (shrinks rho to 1)."""
 
@@ -163,7 +166,7 @@ class EfficiencyRule:
 
     def __init__(
         self, height: int, floor: float, candidate_cost: float, prior: float, env: EnvironmentMap | None = None, settle_after: int | None = None,
-        share: int = 0, equal_area: bool = False,
+        share: int = 0, equal_area: bool = False, pilot: int = 0,
     ) -> None:
         from ..validation import check_float
 
@@ -176,6 +179,7 @@ class EfficiencyRule:
         self.settle_after = settle_after  # None: never settle
         self.share = int(share)  # points per share group (0: each point learns alone)
         self.equal_area = bool(equal_area)
+        self.pilot = int(pilot)  # pilot candidates per point filling the group maps first (0: none)
         self.group_map: AffinityMap | None = None  # per group and cell: sum v / a, sum 1 / a
         self.share_weight = torch.zeros(0, dtype=torch.float64)
         self.map: AffinityMap | None = None  # per cell: sum u^2 / a, sum 1 / a, sum u_pred^2 / a
@@ -195,6 +199,19 @@ class EfficiencyRule:
             groups = -(-n_slots // self.share)
             self.group_map = cleared_map(self.group_map, groups, self.height, 1, 0.0, 0.0, env=self.env, equal_area=self.equal_area)
             self.group_total = torch.zeros(groups, 2, dtype=torch.float64)
+
+    def observe_pilot(self, slots: torch.Tensor, pixels: torch.Tensor, returned: torch.Tensor, predicted: torch.Tensor) -> None:
+        """Add the visibility of pilot rays (a = 1) of points ``slots`` (N,) in cells ``pixels``
+        (1, N) to their groups' maps: returned and predicted radiance (N, 3)."""
+        if slots.numel():
+            got, want = luminance(returned.to(torch.float64)), luminance(predicted.to(torch.float64))
+            v = torch.where(want > 0, got / torch.where(want > 0, want, 1.0), (got > 0).to(torch.float64)).clamp(max=1.0)
+            self._add_to_groups(slots, pixels[0], v, torch.ones_like(v))
+
+    def _add_to_groups(self, slots: torch.Tensor, pix: torch.Tensor, v: torch.Tensor, w: torch.Tensor) -> None:
+        groups, gpix = self._group_pixels(slots, pix)
+        self.group_map.update(groups, None, v, w, gpix[None])
+        self.group_total.index_add_(0, groups, torch.stack((v * w, w), 1))
 
     def set_share_weights(self, weights: torch.Tensor) -> None:
         """Every slot's weight lambda (n_slots,) float64 of its group's evidence (for the tile
@@ -258,9 +275,7 @@ class EfficiencyRule:
         if self.share and slots.numel():
             got, want = luminance(returned.to(torch.float64)), luminance(predicted.to(torch.float64))
             v = torch.where(want > 0, got / torch.where(want > 0, want, 1.0), (got > 0).to(torch.float64)).clamp(max=1.0)
-            groups, gpix = self._group_pixels(slots, feedback.pixels[0, learning])
-            self.group_map.update(groups, None, v, w, gpix[None])
-            self.group_total.index_add_(0, groups, torch.stack((v * w, w), 1))
+            self._add_to_groups(slots, feedback.pixels[0, learning], v, w)
         self.e_sum.index_add_(0, slots, u / a)
         self.m2_sum.index_add_(0, slots, u * u / a)
         self.m2_predicted.index_add_(0, slots, u_pred * u_pred / a)
@@ -329,12 +344,17 @@ class AffinitySampler:
             ``share_size``; the acceptance of a point in a round also uses its group's rays of the
             earlier rounds (their visibility per map cell), weighted by the point's similarity to
             the group (:func:`~torch_affinity.spatial.share_weights`) and handed over to the point's
-            own rays as they accumulate. Still unbiased (earlier rounds only). ``"efficient"`` only.
+            own rays as they accumulate. Still unbiased (earlier rounds only). ``"pilot"``: the
+            same, with the group maps first filled by a pilot: ``pilot_candidates`` candidates a
+            point from an independent stream, traced before the rounds and not counted in the
+            estimate (so unbiased too), whose time counts in the gather's. ``"efficient"`` only.
         share_size: points per share group.
         cells: the efficient rule's cells: ``"latlong"`` (default) or ``"equal-area"`` (rows of
             nearly equal solid angle made of whole pixel rows, none crowded at the poles; see
             :func:`~torch_affinity.affinity_map.cell_tables`; the map's width must be a multiple of
             ``2 * resolution``).
+        pilot_candidates: candidates a point of the pilot (``share="pilot"``); its rays count in
+            the result's ``traced``, not in ``candidates``.
 
     Raises:
         ValueError: unknown rule or out-of-range parameters.
@@ -356,6 +376,7 @@ class AffinitySampler:
         share: str = "none",
         share_size: int = 16,
         cells: str = "latlong",
+        pilot_candidates: int = 16,
     ) -> None:
         from ..validation import MAX_MAP_LEVELS, MAX_MAP_RESOLUTION, MAX_ROUND, check_choice, check_float, check_int
 
@@ -365,7 +386,8 @@ class AffinitySampler:
             raise ValueError("the affinity sampler needs a base sampler with one ray per candidate (not mis-power)")
         rule = check_choice("rule", rule, ("efficient", "paper"))
         adapt = check_choice("adapt", adapt, ("auto", "always"))
-        share = check_choice("share", share, ("none", "group"))
+        share = check_choice("share", share, ("none", "group", "pilot"))
+        pilot_candidates = check_int("pilot_candidates", pilot_candidates, 1, MAX_ROUND)
         share_size = check_int("share_size", share_size, 1, 1024)
         cells = check_choice("cells", cells, ("latlong", "equal-area"))
         round_size = check_int("round_size", round_size, 1, MAX_ROUND)
@@ -395,8 +417,8 @@ class AffinitySampler:
                     f"2 x resolution ({2 * (resolution or 32)}), got {'none' if env is None else env.width}"
                 )
             self.rule = EfficiencyRule(
-                resolution or 32, floor, candidate_cost, 4.0 if prior is None else prior, env, settle_after, share_size if share == "group" else 0,
-                cells == "equal-area",
+                resolution or 32, floor, candidate_cost, 4.0 if prior is None else prior, env, settle_after, share_size if share != "none" else 0,
+                cells == "equal-area", pilot_candidates if share == "pilot" else 0,
             )
         self.resolution = self.rule.height
 
