@@ -154,8 +154,8 @@ def make_base(name: str, env: ta.EnvironmentMap):
 
 
 BASES = ("env", "cosine", "mixture")
-# Coarse cells and a light prior, so that the efficient rule rejects a lot within M candidates
-# (the defaults, 32 rows and prior 4, reject little on these simple scenes: that has no power).
+# Coarse cells (and the default light prior), so that the efficient rule rejects a lot within M
+# candidates (the default 32 rows reject little on these simple scenes: that has no power).
 EFFICIENT = dict(rule="efficient", resolution=8, prior=1.0)
 PAPER = dict(rule="paper", tol=100.0, prior=0.5, resolution=16, levels=5)  # aggressive
 PAPER_DEFAULT = dict(rule="paper")  # tol 1, prior 1
@@ -255,9 +255,9 @@ def test_unbiased_with_candidate_budget(case_name: str, base: str, rule: str) ->
 @pytest.mark.parametrize("case_name", ["sphere_cap", "hot_pixel_behind"])
 def test_default_sampler_unbiased(case_name: str, base: str) -> None:
     """``AffinitySampler(base)`` with every default (efficient rule, 32-row map, round size 16).
-    Its rejection is nil or mild at M = 1024 on these simple scenes (a 32 x 64 map, prior 4, and a
-    hot pixel that holds all the predicted light is never rejected much), so rejection is not
-    asserted here: the matrix above uses an 8-row map and prior 1 so that it rejects a lot, and
+    Its rejection is nil or mild at M = 1024 on these simple scenes (a 32 x 64 map, and a hot
+    pixel that holds all the predicted light is never rejected much), so rejection is not
+    asserted here: the matrix above uses an 8-row map so that it rejects a lot, and
     ``test_fewer_traced_rays_for_the_same_variance`` checks the defaults' rejection in a room."""
     c = case(case_name)
     P, M, seed = MIN_POINTS, M_UNBIASED, seed_of("defaults", case_name, base)

@@ -179,7 +179,7 @@ def _add_gather(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--levels", type=int, default=None, help=f"paper rule: pyramid levels, 1..{MAX_MAP_LEVELS} (default 5)")
     p.add_argument("--resolution", type=int, default=None, help=f"rows of the finest map level, 1..{MAX_MAP_RESOLUTION} (default 16 paper, 32 efficient)")
     p.add_argument("--round", type=int, default=None, help=f"candidates per point per round, 1..{MAX_ROUND} (default 16)")
-    p.add_argument("--prior", type=float, default=None, help="prior weight of cleared map pixels (default 1 paper, 4 efficient)")
+    p.add_argument("--prior", type=float, default=None, help="prior weight of cleared map pixels (default 1)")
     p.add_argument("--floor", type=float, default=None, help="efficient rule: lowest acceptance, in (0, 1] (default 0.1)")
     p.add_argument("--candidate-cost", type=float, default=None, help="efficient rule: candidate cost in traced rays (default 0.25)")
     p.add_argument("--cells", choices=("latlong", "equal-area"), default=None,

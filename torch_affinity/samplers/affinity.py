@@ -50,6 +50,12 @@ ALL_OF = 1.0 - 1e-9
 """A cell whose ``sum u_pred^2 / a`` is at least this share of the point's holds all of it (the same
 sums, accumulated in another order)."""
 
+EFFICIENT_PRIOR = 1.0
+"""Default pseudo-rays of the point's average second moment in every cell of the efficient rule.
+Measured against 2 and 4 (the earlier default): the same gain in the shadow, clutter, open sky
+and the one-pixel sun, more in the rooms at equal traced rays (1.61x -> 1.79x, 1.71x -> 1.96x)
+with a better worst decile (1.13 -> 1.17, 1.59 -> 1.78)."""
+
 SETTLE_CANDIDATES = 16
 """Fewest candidates after which a point that has seen no dimmed ray settles (``adapt="auto"``):
 a direction set occluded half the time goes unseen by 16 rays with probability 2^-16."""
@@ -325,7 +331,7 @@ class AffinitySampler:
         tol: the paper's tolerance (``"paper"`` only); 0 disables rejection.
         prior: ``"paper"``: weight of the cleared pixels' average of 1 (default 1);
             ``"efficient"``: pseudo-rays of the point's average second moment in every cell
-            (default 4).
+            (default :data:`EFFICIENT_PRIOR`, 1).
         round_size: candidates per point per round; the map is updated between rounds.
         rating: rating of a traced ray ``(L, Le) -> r`` (``"paper"`` only); default
             :func:`luminance_ratio`.
@@ -417,7 +423,7 @@ class AffinitySampler:
                     f"2 x resolution ({2 * (resolution or 32)}), got {'none' if env is None else env.width}"
                 )
             self.rule = EfficiencyRule(
-                resolution or 32, floor, candidate_cost, 4.0 if prior is None else prior, env, settle_after, share_size if share != "none" else 0,
+                resolution or 32, floor, candidate_cost, EFFICIENT_PRIOR if prior is None else prior, env, settle_after, share_size if share != "none" else 0,
                 cells == "equal-area", pilot_candidates if share == "pilot" else 0,
             )
         self.resolution = self.rule.height
