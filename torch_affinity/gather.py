@@ -111,6 +111,11 @@ def gather_irradiance(
     Sums are float64 per point, shifted by the first value (a constant integrand has exactly zero
     variance).
 
+    With an affinity sampler that shares learning (``share="group"`` or ``"pilot"``) the points are
+    run in a spatial order (:func:`~torch_affinity.spatial.spatial_order`) and the results put
+    back in the order given; each point keeps the numbers of its own index, and a pilot's rays
+    are counted in ``traced`` (its time in ``seconds``).
+
     Args:
         scene: occluders, or ``None`` for none.
         positions: (P, 3) shading points.
