@@ -37,6 +37,16 @@ def level_heights(height: int, levels: int) -> list[int]:
     return [max(1, height >> k) for k in range(levels)]
 
 
+def level_offsets(heights: list[int]) -> list[int]:
+    """First pixel of every level in a point's map (levels of ``2 h^2`` pixels, finest first)."""
+    return [sum(2 * h * h for h in heights[:k]) for k in range(len(heights))]
+
+
+def level_a_min(heights: list[int], tol: float) -> list[float]:
+    """The paper's lowest acceptance of every level, ``min(1, 1 / (tol h^2))``."""
+    return [1.0 if tol * h * h <= 1.0 else 1.0 / (tol * h * h) for h in heights]
+
+
 class AffinityMap:
     """Batched affinity pyramids for ``n_slots`` shading points.
 
@@ -68,10 +78,9 @@ class AffinityMap:
         if not (math.isfinite(prior) and prior >= 0):
             raise ValueError(f"prior must be finite and >= 0, got {prior}")
         self.heights = level_heights(height, levels)
-        sizes = [2 * h * h for h in self.heights]
-        self.offsets = [sum(sizes[:k]) for k in range(len(sizes))]
-        self.pixels_per_slot = sum(sizes)
-        self.a_min = [1.0 if tol * h * h <= 1.0 else 1.0 / (tol * h * h) for h in self.heights]
+        self.offsets = level_offsets(self.heights)
+        self.pixels_per_slot = sum(2 * h * h for h in self.heights)
+        self.a_min = level_a_min(self.heights, tol)
         self.tol, self.prior = float(tol), float(prior)
         self.n_slots = int(n_slots)
         size = self.n_slots * self.pixels_per_slot

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..affinity_map import cell_tables, level_heights
+from ..affinity_map import cell_tables, level_a_min, level_heights, level_offsets
 from ..envmap import EnvironmentMap
 from ..samplers.affinity import SHARE_PILOT_SEED, AffinitySampler, EfficiencyRule, PaperRule, luminance_ratio
 from ..samplers.base import DirectionSampler
@@ -100,7 +100,7 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
         round_size = sampler.round_size
         if type(rule) is PaperRule and rule.rating is luminance_ratio:
             heights = level_heights(rule.height, rule.levels)
-            a_min = [1.0 if rule.tol * h * h <= 1.0 else 1.0 / (rule.tol * h * h) for h in heights]
+            a_min = level_a_min(heights, rule.tol)
             kind, params = K.PAPER, np.array([rule.prior, rule.tol, 0.0, 0.0, -1.0])
         elif type(rule) is EfficiencyRule:
             heights, a_min = [rule.height], [1.0]
@@ -108,12 +108,12 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
             kind, params = K.EFFICIENT, np.array([rule.prior, 0.0, rule.floor, rule.cost, settle])
         else:
             return None
-    offsets = np.cumsum([0] + [2 * h * h for h in heights[:-1]])
-    rows, cols, nested = cell_tables(heights, shape, getattr(rule, "equal_area", False) if kind == K.EFFICIENT else False)
+    offsets = np.array(level_offsets(heights), np.int64)
+    rows, cols, nested = cell_tables(heights, shape, kind == K.EFFICIENT and rule.equal_area)
     share = rule.share if kind == K.EFFICIENT else 0
     pilot = rule.pilot if kind == K.EFFICIENT else 0
     return _Rule(
-        kind, round_size, share, pilot, params.astype(np.float64), np.array(heights, np.int64), offsets.astype(np.int64), np.array(a_min, np.float64),
+        kind, round_size, share, pilot, params.astype(np.float64), np.array(heights, np.int64), offsets, np.array(a_min, np.float64),
         np.stack([o + r.numpy() * (2 * h) for o, r, h in zip(offsets, rows, heights)]), torch.stack(cols).numpy(), np.array(nested, np.bool_),
     )
 
@@ -226,6 +226,11 @@ class NativeSums:
     sum2: np.ndarray  # (P, 3) float64 sums of (value - shift)^2
     traced: np.ndarray  # (P,) int64
 
+    @classmethod
+    def zeros(cls, P: int) -> NativeSums:
+        """Empty sums of ``P`` points."""
+        return cls(np.zeros(P, np.int64), np.zeros((P, 3)), np.zeros((P, 3)), np.zeros((P, 3)), np.zeros(P, np.int64))
+
 
 def _with_pilot_rays(sums: NativeSums, pilot_traced: np.ndarray | None) -> NativeSums:
     """The sums with the pilot's traced rays counted in ``traced`` (they were traced for the gather)."""
@@ -285,7 +290,7 @@ def run(
     origins_np = np.ascontiguousarray(origins.numpy(), np.float32)
     goal_np = np.ascontiguousarray(goal.numpy(), np.int64)
     limit_np = np.ascontiguousarray(limit.numpy(), np.int64)
-    sums = NativeSums(np.zeros(P, np.int64), np.zeros((P, 3)), np.zeros((P, 3)), np.zeros((P, 3)), np.zeros(P, np.int64))
+    sums = NativeSums.zeros(P)
     done = np.zeros(P, np.int64)
     if P == 0:
         return sums
@@ -315,7 +320,12 @@ def run(
     col_cos, col_sin = np.cos(col_phi), np.sin(col_phi)
     seq_kind = {"halton": K.HALTON, "random": K.RANDOM}[sequence]
     stream = 0 if seq_kind == K.HALTON else 1
-    keys = np.array([stream_key(seed, stream, 0), stream_key(seed, stream, 1), stream_key(seed, ROULETTE_STREAM + 1, 0)], np.int64)
+
+    def stream_keys(seed: int) -> np.ndarray:
+        """The direction keys of dims 0 and 1, then the roulette's (``sequences.hash_uniform``)."""
+        return np.array([stream_key(seed, stream, 0), stream_key(seed, stream, 1), stream_key(seed, ROULETTE_STREAM + 1, 0)], np.int64)
+
+    keys = stream_keys(seed)
     most = int(limit_np.max() if traced_budget else goal_np.max())
     halton_table = np.ascontiguousarray(HaltonSequence(2)._points(min(most, HALTON_TABLE)).numpy())
 
@@ -332,12 +342,9 @@ def run(
     # traced before its group's rounds; they only fill the group's map (their sums are scratch).
     pilot_k = rule.pilot if share else 0
     if pilot_k:
-        pilot_seed = seed ^ SHARE_PILOT_SEED
-        pilot_keys = np.array(
-            [stream_key(pilot_seed, stream, 0), stream_key(pilot_seed, stream, 1), stream_key(pilot_seed, ROULETTE_STREAM + 1, 0)], np.int64
-        )
+        pilot_keys = stream_keys(seed ^ SHARE_PILOT_SEED)
         pilot_goal, pilot_done = np.full(P, pilot_k, np.int64), np.zeros(P, np.int64)
-        scratch = NativeSums(np.zeros(P, np.int64), np.zeros((P, 3)), np.zeros((P, 3)), np.zeros((P, 3)), np.zeros(P, np.int64))
+        scratch = NativeSums.zeros(P)
     budget = K.TRACED if traced_budget else K.CANDIDATES
 
     if scene is None:
@@ -356,6 +363,35 @@ def run(
     buffer_round = max(settled_round, pilot_k)
     no_hit = np.full(group * buffer_round, -1, np.int32)
 
+    def one_round(points, active, k, budget, goal, limit, done, totals, keys, stats, current, ws, shared, shared_maps, pilot):
+        """Draw a round of ``k`` candidates for the group's active slots, trace them, fold them in.
+        Returns ``(rays, slots still active, seconds of the three passes)``."""
+        t0 = time.perf_counter()
+        n = K.draw_round(
+            points, active, k, budget, goal, limit, done, totals.traced, normals_np, origins_np, ids_np,
+            seq_kind, keys, halton_table, base.kind, base.fraction,
+            marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
+            *prod,
+            rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
+            *shared,
+            ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
+        )
+        if n < 0:
+            raise RuntimeError("internal error: an acceptance probability is not in (0, 1]; please report it")
+        t1 = time.perf_counter()
+        hit = trace(ws.ray_o[:n], ws.ray_d[:n]) if (trace is not None and n) else no_hit[:n]
+        t2 = time.perf_counter()
+        still = K.update_round(
+            points, active, budget, goal, limit, n, hit, emissive, face_radiance,
+            ws.ray_slot, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
+            totals.count, totals.shift, totals.sum1, totals.sum2, totals.traced, done,
+            rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.row_terms, rule.col_cells, rule.nested, R,
+            ws.traced_here, ws.check, *shared_maps, pilot,
+        )
+        if still < 0:
+            raise ValueError("ratings must be finite and non-negative")
+        return n, still, (t1 - t0, t2 - t1, time.perf_counter() - t2)
+
     def run_group(g0: int) -> int:
         ws = getattr(local, "ws", None)
         if ws is None:
@@ -371,26 +407,12 @@ def run(
         # Without shared learning the kernels get Nones (compiled without its branches).
         shared = (share, share_np, ws.gcells, ws.gtot, ws.gcurrent) if share else (0, None, None, None, None)
         shared_maps = (share, ws.gcells, ws.gtot, ws.gcurrent) if share else (0, None, None, None)
-        if pilot_k:
-            pilot_stats = np.zeros((G, 7), np.float64)
-            pilot_stats[:, K.SETTLED] = 1.0  # a = 1 for the pilot's candidates
-            ones = np.ones(G, np.bool_)
-            n = K.draw_round(
-                points, ones, pilot_k, K.CANDIDATES, pilot_goal, pilot_goal, pilot_done, scratch.traced, normals_np, origins_np, ids_np,
-                seq_kind, pilot_keys, halton_table, base.kind, base.fraction,
-                marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
-                product, *prod,
-                rule.kind, current, ws.cells, pilot_stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
-                *shared,
-                ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
-            )
-            hit = trace(ws.ray_o[:n], ws.ray_d[:n]) if (trace is not None and n) else no_hit[:n]
-            K.update_round(
-                points, ones, K.CANDIDATES, pilot_goal, pilot_goal, n, hit, emissive, face_radiance,
-                ws.ray_slot, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
-                scratch.count, scratch.shift, scratch.sum1, scratch.sum2, scratch.traced, pilot_done,
-                rule.kind, current, ws.cells, pilot_stats, rule.params, rule.heights, rule.offsets, rule.row_terms, rule.col_cells, rule.nested, R,
-                ws.traced_here, ws.check, *shared_maps, True,
+        if pilot_k:  # settled slots (a = 1) drawing from the pilot's stream into scratch sums
+            pilot_stats = np.zeros_like(stats)
+            pilot_stats[:, K.SETTLED] = 1.0
+            one_round(
+                points, np.ones(G, np.bool_), pilot_k, K.CANDIDATES, pilot_goal, pilot_goal, pilot_done, scratch, pilot_keys, pilot_stats, current, ws,
+                shared, shared_maps, True,
             )
         active = np.ones(G, np.bool_)
         still = G
@@ -399,38 +421,15 @@ def run(
         while still:
             if stop.is_set():  # another group failed, or the caller was interrupted
                 return 0
-            t0 = time.perf_counter()
-            n = K.draw_round(
-                points, active, k, budget, goal_np, limit_np, done, sums.traced, normals_np, origins_np, ids_np,
-                seq_kind, keys, halton_table, base.kind, base.fraction,
-                marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
-                product, *prod,
-                rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
-                *shared,
-                ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
+            n, still, seconds = one_round(
+                points, active, k, budget, goal_np, limit_np, done, sums, keys, stats, current, ws, shared, shared_maps, False
             )
-            if n < 0:
-                raise RuntimeError("internal error: an acceptance probability is not in (0, 1]; please report it")
-            t1 = time.perf_counter()
-            hit = trace(ws.ray_o[:n], ws.ray_d[:n]) if (trace is not None and n) else no_hit[:n]
-            t2 = time.perf_counter()
-            still = K.update_round(
-                points, active, budget, goal_np, limit_np, n, hit, emissive, face_radiance,
-                ws.ray_slot, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
-                sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, done,
-                rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.row_terms, rule.col_cells, rule.nested, R,
-                ws.traced_here, ws.check, *shared_maps, False,
-            )
-            if still < 0:
-                raise ValueError("ratings must be finite and non-negative")
             if k < settled_round and bool(stats[active, K.SETTLED].all()):  # a = 1 from now on: the base's rounds
                 k = settled_round
-            t3 = time.perf_counter()
             if progress is not None:
                 progress(n if traced_budget else int(ws.counted[:G].sum()))
-            clock[0] += t1 - t0
-            clock[1] += t2 - t1
-            clock[2] += t3 - t2
+            for i, t in enumerate(seconds):
+                clock[i] += t
         if timings is not None:
             with lock:
                 for key, seconds in zip(("draw", "trace", "update"), clock):

@@ -8,7 +8,7 @@ decisions and agree on every estimate up to the order of float64 sums. Everythin
 machine, loaded from disk by later processes).
 
 Sampler kinds: :data:`ENV`, :data:`COSINE`, :data:`MIXTURE` (environment with probability
-``fraction``, else cosine); with ``product`` set, the product sampler takes the environment
+``fraction``, else cosine); with the product sampler's tables given, it takes the environment
 sampler's place in :data:`ENV` and :data:`MIXTURE`. Rule kinds: :data:`NO_RULE` (a = 1), :data:`PAPER`, :data:`EFFICIENT`.
 Sequence kinds: :data:`HALTON`, :data:`RANDOM`.
 """
@@ -359,6 +359,36 @@ def add_to_group(gcells, gtot, gcurrent, sg, qg, v, w):
 
 
 @_inline
+def map_layout(heights, nested):
+    """Whether some level is finer than the environment map (cells from the angles), and the
+    records of one slot's map."""
+    fine_levels = False
+    pixels_per_slot = 0
+    for level in range(heights.shape[0]):
+        fine_levels = fine_levels or not nested[level]
+        pixels_per_slot += 2 * heights[level] * heights[level]
+    return fine_levels, pixels_per_slot
+
+
+@_inline
+def map_record(g, level, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested):
+    """Slot ``g``'s record at ``level`` of a direction in environment pixel (er, ec): from the
+    integer tables when every level is nested, else :func:`map_pixel`."""
+    if fine_levels:
+        return map_pixel(g, level, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
+    return g * pixels_per_slot + row_terms[level, er] + col_cells[level, ec]
+
+
+@_inline
+def ratio(got, want):
+    """``samplers.affinity.ratio_of``: returned over predicted luminance (1 for light where none
+    was predicted, 0 for none)."""
+    if want > 0:
+        return got / want
+    return 1.0 if got > 0 else 0.0
+
+
+@_inline
 def luminance(r, g, b):
     return r * LUM_R + g * LUM_G + b * LUM_B
 
@@ -368,7 +398,7 @@ def draw_round(
     points, active, K, budget, goal, limit, done, n_traced, normals, origins, ids,
     seq_kind, keys, halton_table, samp_kind, fraction,
     marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
-    product, point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
+    point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
     rule_kind, current, cells, stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
     share, share_w, gcells, gtot, gcurrent,
     ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
@@ -390,9 +420,9 @@ def draw_round(
             radical inverses in bases 2 and 3 of the counters below n.
         samp_kind, fraction, marginal .. col_sin: the base sampler (its tables, float64/int32;
             col_cos, col_sin: (W,) float64 cos and sin of every column's first phi).
-        product .. pixel_ratio: whether the map technique (:data:`ENV`, or the environment half of
-            :data:`MIXTURE`) is the product sampler instead, and its tables (``point_bin`` ..
-            ``pixel_ratio`` all None otherwise: Numba then compiles a version without them)
+        point_bin .. pixel_ratio: the product sampler's tables when it is the map technique
+            (:data:`ENV`, or the environment half of :data:`MIXTURE`) instead of the environment
+            sampler; all None otherwise (Numba then compiles a version without them)
             (``samplers.product.ProductTables``; ps: (9,) int64 N, Hc, Wc, bh, bw and the guide
             sizes of the coarse-row, coarse-column, fine-row and fine-column tables; point_bin:
             (P,) int64 every point's normal bin).
@@ -431,13 +461,8 @@ def draw_round(
     identity = R[0] == 1.0 and R[4] == 1.0 and R[8] == 1.0 and R[1] == 0.0 and R[2] == 0.0 and R[3] == 0.0 and R[5] == 0.0 and R[6] == 0.0 and R[7] == 0.0
     n_rays = 0
     prior, floor_, cost = rule_f[0], rule_f[2], rule_f[3]
-    fine_levels = False
-    for level in range(heights.shape[0]):
-        fine_levels = fine_levels or not nested[level]
     levels = heights.shape[0]
-    pixels_per_slot = 0
-    for level in range(levels):
-        pixels_per_slot += 2 * heights[level] * heights[level]
+    fine_levels, pixels_per_slot = map_layout(heights, nested)
     for g in range(G):
         counted[g] = 0
         first_ray[g] = -1
@@ -561,10 +586,7 @@ def draw_round(
             a = 1.0
             if rule_kind == EFFICIENT:
                 if scale > 0:
-                    if fine_levels:
-                        q = map_pixel(g, 0, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
-                    else:
-                        q = g * pixels_per_slot + row_terms[0, er] + col_cells[0, ec]
+                    q = map_record(g, 0, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
                     pm2 = prior_m2
                     if gcells is not None:
                         if lam > 0:
@@ -572,10 +594,7 @@ def draw_round(
                     a = efficient_acceptance(cells, q, current[g], scale, pm2, inv_pred, prior, floor_)
             elif rule_kind == PAPER:
                 for level in range(levels):
-                    if fine_levels:
-                        q = map_pixel(g, level, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
-                    else:
-                        q = g * pixels_per_slot + row_terms[level, er] + col_cells[level, ec]
+                    q = map_record(g, level, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
                     if cells[q, 0] == current[g]:
                         den = cells[q, 2] + prior
                         a_t = (cells[q, 1] + prior) / (den if den > 1e-300 else 1e-300)
@@ -649,12 +668,7 @@ def update_round(
     G = points.shape[0]
     levels = heights.shape[0]
     settle_after = rule_f[4]
-    fine_levels = False
-    for level in range(levels):
-        fine_levels = fine_levels or not nested[level]
-    pixels_per_slot = 0
-    for level in range(levels):
-        pixels_per_slot += 2 * heights[level] * heights[level]
+    fine_levels, pixels_per_slot = map_layout(heights, nested)
     # The moments' shift: the value of each point's very first candidate.
     for g in range(G):
         p = points[g]
@@ -717,14 +731,11 @@ def update_round(
         if fine_levels:
             theta, phi = map_angles(ray_wi[r, 0], ray_wi[r, 1], ray_wi[r, 2], R)
         if rule_kind == PAPER:
-            rating = got / want if want > 0 else (1.0 if got > 0 else 0.0)
+            rating = ratio(got, want)
             if not (rating >= 0.0) or rating == math.inf:
                 return -1
             for level in range(levels):
-                if fine_levels:
-                    q = map_pixel(g, level, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
-                else:
-                    q = g * pixels_per_slot + row_terms[level, er] + col_cells[level, ec]
+                q = map_record(g, level, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
                 if cells[q, 0] != current[g]:
                     cells[q, 1] = 0.0
                     cells[q, 2] = 0.0
@@ -734,13 +745,10 @@ def update_round(
         else:
             if not pilot and stats[g, SETTLED] > 0:
                 continue
-            if fine_levels:
-                q = map_pixel(g, 0, er, ec, theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
-            else:
-                q = g * pixels_per_slot + row_terms[0, er] + col_cells[0, ec]
+            q = map_record(g, 0, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
             if gcells is not None:  # the ray's visibility, into its group's map
                 sg = g // share
-                v = got / want if want > 0 else (1.0 if got > 0 else 0.0)
+                v = ratio(got, want)
                 add_to_group(gcells, gtot, gcurrent, sg, sg * pixels_per_slot + q - g * pixels_per_slot, v if v < 1.0 else 1.0, inv_a)
             if pilot:  # a pilot ray teaches the group only
                 continue
@@ -796,7 +804,7 @@ def update_round(
             theta, phi = 0.0, 0.0
             if fine_levels:
                 theta, phi = map_angles(ray_wi[r, 0], ray_wi[r, 1], ray_wi[r, 2], R)
-            q = map_pixel(g, 0, ray_er[r], ray_ec[r], theta, phi, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
+            q = map_record(g, 0, ray_er[r], ray_ec[r], theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
             if not cells[q, 3] >= ALL_OF * stats[g, 3]:
                 check[g] = 2  # light elsewhere: keep adapting
         for g in range(G):
