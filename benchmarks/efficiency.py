@@ -27,7 +27,7 @@ import torch
 
 import torch_affinity as ta
 from torch_affinity.envmap import luminance
-from torch_affinity.metrics import relative_luminance_errors
+from torch_affinity.metrics import relative_luminance_errors, relative_scale
 from torch_affinity.scenes import BENCHMARK_SCENES
 
 
@@ -91,8 +91,7 @@ def rel_mse(est: torch.Tensor, ref: torch.Tensor, ref_var: torch.Tensor | None =
     err = relative_luminance_errors(est, ref)
     if ref_var is None:
         return err
-    r = luminance(ref.to(torch.float64))
-    return err - ref_var / (r * r + 1e-2 * float((r * r).mean()))
+    return err - ref_var / relative_scale(luminance(ref.to(torch.float64)))
 
 
 def reference(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, env: ta.EnvironmentMap, candidates: int) -> tuple[torch.Tensor, torch.Tensor, str]:
@@ -110,7 +109,7 @@ def reference(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, env:
     def relative_variance(sampler) -> float:
         r = ta.gather_irradiance(scene, pos, nrm, sampler, 1024, seed=20_000, sequence="random", progress=False)
         lum = luminance(r.irradiance.to(torch.float64))
-        return float((luminance(r.variance.to(torch.float64)) / (lum * lum + 1e-2 * float((lum * lum).mean()))).mean())
+        return float((luminance(r.variance.to(torch.float64)) / relative_scale(lum)).mean())
 
     name = min(options, key=lambda k: relative_variance(options[k]))
     halves = [ta.gather_irradiance(scene, pos, nrm, options[name], candidates // 2, seed=10_000 + k, sequence="random", progress=False).irradiance

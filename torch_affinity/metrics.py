@@ -36,7 +36,7 @@ import math
 import kornia
 import torch
 
-__all__ = ["TONEMAPS", "mse", "psnr", "relative_mse", "relative_luminance_errors", "ssim", "tonemap"]
+__all__ = ["TONEMAPS", "mse", "psnr", "relative_luminance_errors", "relative_mse", "relative_scale", "ssim", "tonemap"]
 
 TONEMAPS = ("reinhard", "log", "clamp")
 """Tone maps accepted by :func:`tonemap`, :func:`psnr` and :func:`ssim`."""
@@ -222,7 +222,15 @@ def relative_luminance_errors(estimate: torch.Tensor, reference: torch.Tensor, d
     from .envmap import luminance
 
     e, r = luminance(estimate.to(_F64)), luminance(reference.to(_F64))
-    return (e - r) ** 2 / (r * r + dark * float((r * r).mean()))
+    return (e - r) ** 2 / relative_scale(r, dark)
+
+
+def relative_scale(reference_luminance: torch.Tensor, dark: float = 1e-2) -> torch.Tensor:
+    """The denominator (...) float64 of :func:`relative_luminance_errors` for reference luminances
+    (...): ``lum^2 + dark * mean(lum^2)`` (to put other squared quantities, such as variances,
+    on the same relative scale)."""
+    r = reference_luminance.to(_F64)
+    return r * r + dark * float((r * r).mean())
 
 
 def _peaks(t_ref: torch.Tensor, kind: str, peak: float | None) -> list[float]:

@@ -67,7 +67,12 @@ def luminance_ratio(L: torch.Tensor, Le: torch.Tensor) -> torch.Tensor:
     Where the prediction is zero the rating is 1 if the ray returned light (an emitting
     occluder against a black sky) and 0 otherwise. May exceed 1 (bright occluders). (N,) float64.
     """
-    got, want = luminance(L.to(torch.float64)), luminance(Le.to(torch.float64))
+    return ratio_of(luminance(L.to(torch.float64)), luminance(Le.to(torch.float64)))
+
+
+def ratio_of(got: torch.Tensor, want: torch.Tensor) -> torch.Tensor:
+    """``got / want`` (N,) float64 of luminances, 1 where only ``want`` is 0 and light came back, 0
+    where neither carries light (:func:`luminance_ratio`)."""
     return torch.where(want > 0, got / torch.where(want > 0, want, torch.ones_like(want)), (got > 0).to(torch.float64))
 
 
@@ -210,8 +215,7 @@ class EfficiencyRule:
         """Add the visibility of pilot rays (a = 1) of points ``slots`` (N,) in cells ``pixels``
         (1, N) to their groups' maps: returned and predicted radiance (N, 3)."""
         if slots.numel():
-            got, want = luminance(returned.to(torch.float64)), luminance(predicted.to(torch.float64))
-            v = torch.where(want > 0, got / torch.where(want > 0, want, 1.0), (got > 0).to(torch.float64)).clamp(max=1.0)
+            v = luminance_ratio(returned, predicted).clamp(max=1.0)
             self._add_to_groups(slots, pixels[0], v, torch.ones_like(v))
 
     def _add_to_groups(self, slots: torch.Tensor, pix: torch.Tensor, v: torch.Tensor, w: torch.Tensor) -> None:
@@ -272,16 +276,13 @@ class EfficiencyRule:
         the rays that returned less than predicted (dimmed); settled points learn nothing more."""
         learning = ~self.settled[feedback.slots]
         slots, a, u, u_pred = feedback.slots[learning], feedback.a[learning], feedback.u[learning], feedback.u_pred[learning]
-        returned, predicted = feedback.L[learning], feedback.Le[learning]
-        dimmed = luminance(returned.to(torch.float64)) < luminance(predicted.to(torch.float64))
-        self.dimmed.index_add_(0, slots, dimmed.to(torch.float64))
+        got, want = luminance(feedback.L[learning].to(torch.float64)), luminance(feedback.Le[learning].to(torch.float64))
+        self.dimmed.index_add_(0, slots, (got < want).to(torch.float64))
         self._round = (slots, feedback.pixels[:, learning])
         w = 1.0 / a
         self.map.update(slots, None, u * u, w, feedback.pixels[:, learning], extra=(u_pred * u_pred * w)[None])
         if self.share and slots.numel():
-            got, want = luminance(returned.to(torch.float64)), luminance(predicted.to(torch.float64))
-            v = torch.where(want > 0, got / torch.where(want > 0, want, 1.0), (got > 0).to(torch.float64)).clamp(max=1.0)
-            self._add_to_groups(slots, feedback.pixels[0, learning], v, w)
+            self._add_to_groups(slots, feedback.pixels[0, learning], ratio_of(got, want).clamp(max=1.0), w)
         self.e_sum.index_add_(0, slots, u / a)
         self.m2_sum.index_add_(0, slots, u * u / a)
         self.m2_predicted.index_add_(0, slots, u_pred * u_pred / a)

@@ -23,6 +23,15 @@ def row_cos_edges(H: int) -> torch.Tensor:
     return edges
 
 
+def pixel_mass(env: EnvironmentMap) -> tuple[torch.Tensor, torch.Tensor]:
+    """Luminance and its mass ``lum x Omega`` per pixel, both (H, W) float64, with ``Omega`` the
+    pixel's exact solid angle (the integral of sin(theta) over it)."""
+    H, W = env.height, env.width
+    edges = row_cos_edges(H)
+    lum = luminance(env.radiance.to(torch.float64))
+    return lum, lum * ((edges[:-1] - edges[1:]) * (TWO_PI / W))[:, None]
+
+
 def _choose_pixels(
     u: torch.Tensor, dist: Distribution2D, cos_edges: torch.Tensor, pixel_pdf: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -104,9 +113,8 @@ class EnvironmentSampler:
         self.env = env
         H, W = env.height, env.width
         self.cos_edges = row_cos_edges(H)
-        omega_row = (self.cos_edges[:-1] - self.cos_edges[1:]) * (TWO_PI / W)  # (H,)
-        lum = luminance(env.radiance.to(torch.float64))  # (H, W)
-        self.distribution = Distribution2D.from_mass(lum * omega_row[:, None])  # pixel mass: lum x solid angle
+        lum, mass = pixel_mass(env)
+        self.distribution = Distribution2D.from_mass(mass)
         self.total = self.distribution.total  # integral of luminance over the sphere
         self.pixel_pdf = (lum / self.total).reshape(-1) if self.total > 0 else torch.zeros(H * W, dtype=torch.float64)
         self.to_world = env.to_world.reshape(-1).contiguous()  # (9,) row-major

@@ -56,10 +56,10 @@ from dataclasses import dataclass
 
 import torch
 
-from ..envmap import EnvironmentMap, luminance
+from ..envmap import EnvironmentMap
 from ..warp import TWO_PI
 from .distribution import cdf_rows, fit_guide, invert_cdf
-from .environment import INSIDE, _directions, row_cos_edges
+from .environment import INSIDE, _directions, pixel_mass, row_cos_edges
 from .record import DirectionSample
 
 RADIUS_MARGIN = 1e-9
@@ -281,10 +281,7 @@ class ProductTables:
 def _build_tables(env: EnvironmentMap, bins: int, cells: int) -> ProductTables:
     H, W = env.height, env.width
     Hc, Wc = min(cells, H), min(2 * cells, W)
-    cos_edges = row_cos_edges(H)
-    omega = ((cos_edges[:-1] - cos_edges[1:]) * (TWO_PI / W))[:, None].expand(H, W)
-    lum = luminance(env.radiance.to(torch.float64))
-    mass = lum * omega  # (H, W)
+    lum, mass = pixel_mass(env)  # (H, W)
     cell_of_row, cell_of_col = torch.arange(H) * Hc // H, torch.arange(W) * Wc // W
     pixel_cell = (cell_of_row[:, None] * Wc + cell_of_col[None, :]).reshape(-1)
     C = Hc * Wc
