@@ -19,7 +19,7 @@ import trimesh
 import torch_affinity as ta
 from conftest import up_points
 from torch_affinity.samplers.affinity import SHARE_PILOT_SEED
-from torch_affinity.scenes import window_room
+from torch_affinity.scenes import open_sky, window_room
 from torch_affinity.spatial import share_weights, spatial_order
 from torch_affinity.testing import assert_unbiased, detectable_relative_bias
 
@@ -188,6 +188,15 @@ def test_pilot_rays_teach_the_group_and_are_counted() -> None:
     main = pilot.traced - alone.traced  # the main pass's rays, per point
     assert bool((main >= 0).all()) and bool((main <= pilot.candidates).all())
     assert main.sum() < group.traced.sum()
+    # Under an open sky nothing is rejected (every point settles): the count is exact, the main
+    # pass's rays (the base's) plus the pilot's.
+    sky = open_sky(points_per_side=8, env_height=32)
+    sky_scene, env_s = sky.scene(), ta.EnvironmentSampler(sky.env)
+    got = ta.gather_irradiance(sky_scene, sky.positions, sky.normals, ta.AffinitySampler(env_s, share="pilot"), 64, seed=1)
+    base = ta.gather_irradiance(sky_scene, sky.positions, sky.normals, env_s, 64, seed=1)
+    pilot_only = ta.gather_irradiance(sky_scene, sky.positions, sky.normals, env_s, 16, seed=1 ^ SHARE_PILOT_SEED)
+    assert torch.equal(got.traced, base.traced + pilot_only.traced)
+    assert torch.equal(got.candidates, base.candidates)
 
 
 def test_two_window_room_lamp_and_windows() -> None:
