@@ -157,13 +157,14 @@ BASES = ("env", "cosine", "mixture")
 # Coarse cells (and the default light prior), so that the efficient rule rejects a lot within M
 # candidates (the default 32 rows reject little on these simple scenes: that has no power).
 EFFICIENT = dict(rule="efficient", resolution=8, prior=1.0)
+EFFICIENT_ALWAYS = dict(EFFICIENT, adapt="always")  # rejection to the end: no point settles on its savings
 PAPER = dict(rule="paper", tol=100.0, prior=0.5, resolution=16, levels=5)  # aggressive
 PAPER_DEFAULT = dict(rule="paper")  # tol 1, prior 1
 
 
 def rule_kwargs(case_name: str, base: str, rule: str) -> dict:
     if rule == "efficient":
-        return EFFICIENT
+        return EFFICIENT_ALWAYS
     if base == "cosine" and case_name.startswith("hot_pixel"):
         # A cosine sampler on a black map with one hot pixel: the aggressive map rejects the
         # black sky down to 1 / (tol h^2) and the coarse pixels around the hot one with it, so
@@ -561,6 +562,38 @@ def test_settling_is_per_point_and_keeps_adapting_where_occluded(engine: str) ->
     assert_unbiased(r.irradiance[:, 0] - exact, 0.0, z_max=4.0, what=f"settle, {engine}")
 
 
+@pytest.mark.parametrize("engine", ["native", "torch"])
+def test_points_with_little_occlusion_settle_and_stay_unbiased(engine: str) -> None:
+    """A small sphere hides 20% of the environment sampler's candidates in the support: less than
+    a candidate costs (0.25 of a ray), so roulette cannot pay for its map and the default points
+    settle, tracing (nearly) all of the base's rays, while ``adapt="always"`` rejects. Both stay
+    unbiased against E = pi L (1 - (r / d)^2)."""
+    share = 0.2  # 1 - cos(alpha) of the hidden cone over the hemisphere's solid angle
+    sin2 = 1.0 - (1.0 - share) ** 2
+    d = 2.0
+    sphere = trimesh.creation.icosphere(subdivisions=6, radius=d * math.sqrt(sin2))
+    sphere.apply_translation([0.0, 0.0, d])
+    scene, env = ta.Scene.from_trimesh(sphere), constant_env()
+    exact = math.pi * (1.0 - sin2)
+    P, M, seed = 400, 256, seed_of("little occlusion", engine)
+    pos, nrm = up_points(P)
+    base = gather_adaptive(scene, pos, nrm, ta.EnvironmentSampler(env), M, seed=seed, engine=engine)
+    kw = dict(rule="efficient", resolution=8)
+    default = gather_adaptive(scene, pos, nrm, AffinitySampler(ta.EnvironmentSampler(env), **kw), M, seed=seed, engine=engine)
+    always = gather_adaptive(scene, pos, nrm, AffinitySampler(ta.EnvironmentSampler(env), adapt="always", **kw), M, seed=seed, engine=engine)
+    for r, what in ((default, "default"), (always, "always")):
+        assert_sane(r, M)
+        assert_unbiased(r.irradiance[:, 0], exact, z_max=4.0, what=f"little occlusion, {what}, {engine}")
+
+    def as_base(r: ta.GatherResult) -> float:
+        """Share of the points whose estimate is the base's (a = 1 for every candidate)."""
+        same = (r.traced == base.traced) & ((r.irradiance[:, 0] - base.irradiance[:, 0]).abs() <= 1e-12 * base.irradiance[:, 0])
+        return same.double().mean().item()
+
+    assert as_base(default) > 0.8  # settled after their first round
+    assert as_base(always) < 0.2  # adapting to the end rejects, or weights kept rays by 1 / a
+
+
 @pytest.mark.parametrize("base", ["env", "mixture"])
 @pytest.mark.parametrize("rule", ["efficient", "paper"])
 def test_one_pixel_sun_of_1e6_behind_a_sphere(base: str, rule: str) -> None:
@@ -715,7 +748,7 @@ def test_halton_and_random_sequences_both_unbiased(sequence: str, rule: str) -> 
     with Halton numbers is covered by the matrix above; this pairs them on one setup.)"""
     c = case("hot_pixel_behind")
     P, M, seed = SEQUENCE_POINTS[sequence, rule], 512, seed_of("sequence", sequence, rule)
-    kwargs = EFFICIENT if rule == "efficient" else PAPER
+    kwargs = EFFICIENT_ALWAYS if rule == "efficient" else PAPER
     r = gather(c, AffinitySampler(make_base("env", c.env), **kwargs), P, M, seed, sequence=sequence)
     assert_sane(r, M)
     what = f"{sequence}, {rule}"

@@ -195,7 +195,7 @@ class _Workspace:
         # Epoch 0 in every record: empty, since a slot's epoch is bumped to 1 or more before use
         # (and the pages of np.zeros stay untouched until a record is written).
         self.cells = np.zeros((group * pixels, 4), np.float64)
-        self.stats = np.zeros((group, 7), np.float64)
+        self.stats = np.zeros((group, K.STATS), np.float64)
         self.ray_slot = np.empty(rays, np.int64)
         self.ray_o = np.empty((rays, 3), np.float32)
         self.ray_d = np.empty((rays, 3), np.float32)

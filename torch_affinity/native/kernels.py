@@ -22,7 +22,8 @@ from numba import njit
 
 ENV, COSINE, MIXTURE = 0, 1, 2
 NO_RULE, PAPER, EFFICIENT = 0, 1, 2
-DIMMED, SETTLED = 5, 6  # columns of the efficient rule's per-point stats
+DIMMED, SETTLED, VISIBLE = 5, 6, 7  # columns of the efficient rule's per-point stats
+STATS = 8
 HALTON, RANDOM = 0, 1
 CANDIDATES, TRACED = 0, 1
 
@@ -429,9 +430,9 @@ def draw_round(
         rule_kind: the acceptance rule; current: (G,) float64 epoch of each slot's map;
             cells: (G * pixels, 4) float64 map records (epoch, then the channels: ``sum r w``,
             ``sum w``, and the efficient rule's ``sum u_pred^2 w``), one cache line each; a
-            record whose epoch is not its slot's is empty; stats: (G, 7) float64 per-slot
+            record whose epoch is not its slot's is empty; stats: (G, STATS) float64 per-slot
             sums of the efficient rule (candidates, u / a, u^2 / a, u_pred^2 / a, 1 / a), then its
-            count of dimmed rays and whether it is settled (``samplers.affinity.EfficiencyRule``);
+            count of dimmed rays, whether it is settled, and the sum v / a of its rays' visibility (``samplers.affinity.EfficiencyRule``);
             rule_f: (5,) float64 (prior, tol, floor, cost, candidates after which a point that has
             seen no dimmed ray settles; negative: never); heights, offsets, a_min: (levels,) the pyramid
             (one level for the efficient rule); row_terms, col_cells: (levels, H) and
@@ -716,8 +717,8 @@ def update_round(
         sum2[p, 0] += d0 * d0
         sum2[p, 1] += d1 * d1
         sum2[p, 2] += d2 * d2
-        if rule_kind == NO_RULE:
-            continue
+        if rule_kind == NO_RULE or (rule_kind == EFFICIENT and not pilot and stats[g, SETTLED] > 0):
+            continue  # a settled point's rays teach nothing
         # Returned radiance (0 behind a black occluder) and the prediction.
         if value_w > 0:
             got = luminance(np.float64(L0), np.float64(L1), np.float64(L2))
@@ -743,15 +744,16 @@ def update_round(
                 cells[q, 1] += rating * inv_a
                 cells[q, 2] += inv_a
         else:
-            if not pilot and stats[g, SETTLED] > 0:
-                continue
             q = map_record(g, 0, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
+            v = ratio(got, want)
+            if v > 1.0:
+                v = 1.0
             if gcells is not None:  # the ray's visibility, into its group's map
                 sg = g // share
-                v = ratio(got, want)
-                add_to_group(gcells, gtot, gcurrent, sg, sg * pixels_per_slot + q - g * pixels_per_slot, v if v < 1.0 else 1.0, inv_a)
+                add_to_group(gcells, gtot, gcurrent, sg, sg * pixels_per_slot + q - g * pixels_per_slot, v, inv_a)
             if pilot:  # a pilot ray teaches the group only
                 continue
+            stats[g, VISIBLE] += v * inv_a
             if got < want:
                 stats[g, DIMMED] += 1.0
             bw = ray_bw[r]
@@ -789,9 +791,13 @@ def update_round(
         n_traced[p] += traced_here[g]
         if rule_kind == EFFICIENT:
             stats[g, 0] += c
-            if settle_after >= 0 and stats[g, SETTLED] == 0 and stats[g, 0] >= settle_after and stats[g, 0] - c < settle_after:
-                check[g] = 1
-                checking += 1
+            if settle_after >= 0 and stats[g, SETTLED] == 0 and stats[g, 0] >= settle_after:
+                inv_a = stats[g, 4]
+                if inv_a > 0 and inv_a - stats[g, VISIBLE] < (rule_f[3] - 1.0) * inv_a:
+                    stats[g, SETTLED] = 1.0  # too little of its base is occluded for roulette to pay
+                if stats[g, 0] - c < settle_after:
+                    check[g] = 1
+                    checking += 1
     if checking > 0:
         # The settle check, once, at the round in which a point reaches ``settle_after``
         # candidates: it settles if no ray was dimmed, or if every ray of the round fell in a cell

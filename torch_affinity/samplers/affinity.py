@@ -203,7 +203,9 @@ class EfficiencyRule:
         self.e_sum = torch.zeros(n_slots, dtype=torch.float64)
         self.m2_sum = torch.zeros(n_slots, dtype=torch.float64)
         self.n = torch.zeros(n_slots, dtype=torch.float64)
+        self.inv_a = torch.zeros(n_slots, dtype=torch.float64)  # sum 1 / a: the traced rays' estimate of the candidates
         self.dimmed = torch.zeros(n_slots, dtype=torch.float64)  # traced rays that returned less than predicted
+        self.visible = torch.zeros(n_slots, dtype=torch.float64)  # sum v / a of the visibility v = min(1, returned / predicted)
         self.settled = torch.zeros(n_slots, dtype=torch.bool)
         self._round = (torch.zeros(0, dtype=torch.int64), torch.zeros(1, 0, dtype=torch.int64))  # this round's learning rays: slots, cells
         if self.share:
@@ -280,23 +282,31 @@ class EfficiencyRule:
         self.dimmed.index_add_(0, slots, (got < want).to(torch.float64))
         self._round = (slots, feedback.pixels[:, learning])
         w = 1.0 / a
+        v = ratio_of(got, want).clamp(max=1.0)
+        self.visible.index_add_(0, slots, v * w)
         self.map.update(slots, None, u * u, w, feedback.pixels[:, learning], extra=(u_pred * u_pred * w)[None])
         if self.share and slots.numel():
-            self._add_to_groups(slots, feedback.pixels[0, learning], ratio_of(got, want).clamp(max=1.0), w)
+            self._add_to_groups(slots, feedback.pixels[0, learning], v, w)
         self.e_sum.index_add_(0, slots, u / a)
         self.m2_sum.index_add_(0, slots, u * u / a)
         self.m2_predicted.index_add_(0, slots, u_pred * u_pred / a)
+        self.inv_a.index_add_(0, slots, w)
 
     def count(self, slots: torch.Tensor, candidates: torch.Tensor) -> None:
         """Add the round's counted candidates (A,) of points ``slots`` (A,), and settle the points
         that reach ``settle_after`` candidates without a dimmed ray, or with every ray of the
-        round in a cell holding all of their predicted second moment: a = 1 for them from then on."""
+        round in a cell holding all of their predicted second moment, or, from then on, whose
+        rays show less of their base's candidates occluded than a candidate costs (roulette
+        could not pay for its map): a = 1 for them from then on."""
         before = self.n[slots].clone()
         self.n[slots] += candidates.to(torch.float64)
         round_slots, round_pixels = self._round
         self._round = (round_slots[:0], round_pixels[:, :0])
         if self.settle_after is None:
             return
+        inv_a = self.inv_a[slots]
+        cheap = (self.n[slots] >= self.settle_after) & (inv_a > 0) & (inv_a - self.visible[slots] < (self.cost - 1.0) * inv_a)
+        self.settled[slots] |= cheap
         # The settle check, once, in the round a point reaches settle_after candidates: it settles
         # if no ray has been dimmed, or if every ray of the round fell in a cell holding all of
         # the point's predicted second moment (acceptance 1 whatever it returns: a one-pixel sun).
@@ -341,7 +351,10 @@ class AffinitySampler:
         adapt: ``"auto"`` (default): with the ``"efficient"`` rule, a point *settles* after its
             first :data:`SETTLE_CANDIDATES` candidates (or its first round, if larger) when none of
             its rays returned less than the base predicted (nothing occluded them), or when all of
-            that round's rays fell in one cell holding all of its predicted light (a one-pixel sun):
+            that round's rays fell in one cell holding all of its predicted light (a one-pixel sun),
+            or, at the end of any later round, when its rays show less of the base's candidates
+            occluded than ``candidate_cost`` (``sum (1 - v) / a < candidate_cost sum 1 / a``, v the
+            visibility of a traced ray: roulette could not save enough rays to pay for the map):
             it keeps a = 1 for the rest of its candidates and pays no map cost, and a group of
             points that have all settled runs in the base sampler's rounds. The decision depends
             on earlier rounds only, so the estimate stays unbiased. ``"always"``: every point
