@@ -318,7 +318,7 @@ def efficient_terms(stats, g, cost, prior):
 
 
 @_inline
-def efficient_acceptance(cells, q, epoch, scale, prior_m2, inv_pred, prior, floor_):
+def efficient_acceptance(cells, q, epoch, scale, prior_m2, inv_pred, total_w, prior, floor_):
     """``samplers.affinity._efficient_acceptance`` of map record ``q`` (``scale > 0``)."""
     s2 = 0.0
     t = 0.0
@@ -327,10 +327,13 @@ def efficient_acceptance(cells, q, epoch, scale, prior_m2, inv_pred, prior, floo
         s2 = cells[q, 1]
         t = cells[q, 2]
         share = cells[q, 3] * inv_pred
-    a = scale * math.sqrt((s2 + prior_m2) / (t + prior))
-    sh2 = share * share
-    if sh2 > a:
-        a = sh2
+    rho = (share * total_w + prior) / (t + prior)
+    a = scale * math.sqrt((s2 + prior_m2 * rho) / (t + prior))
+    guard = share * share
+    guard = guard * guard
+    guard = guard * guard
+    if guard > a:
+        a = guard
     return clamp(a, floor_, 1.0)
 
 
@@ -501,15 +504,16 @@ def draw_round(
                 else:
                     lam = 0.0
             # Every cell's weight sum t is at most the point's total (positive terms, monotone
-            # rounding) and its s2 at least 0, and the group's factor at least
-            # kappa / (lam group total + kappa) (a margin covers rounding), so
-            # a >= scale sqrt(f_min prior_m2 / (total + prior)): when that is >= 1 every
-            # acceptance of the round is exactly 1 (no map lookup needed).
-            f_min = 1.0
+            # rounding), its s2 and share at least 0 (so rho >= prior / (total + prior)), and the
+            # group's factor at least kappa / (lam group total + kappa) (a margin covers
+            # rounding), so a >= scale sqrt(f_min prior_m2 prior) / (total + prior): when that
+            # is >= 1 every acceptance of the round is exactly 1 (no map lookup needed).
+            total_w = stats[g, 4]
+            f_min = 1.0 - 1e-9
             if gcells is not None:
                 if lam > 0:
                     f_min = SHARE_KAPPA / (lam * gtot[sg, 1] + SHARE_KAPPA) * (1.0 - 1e-9)
-            if scale > 0 and scale * math.sqrt(f_min * prior_m2 / (stats[g, 4] + prior)) >= 1.0:
+            if scale > 0 and scale * math.sqrt(f_min * prior_m2 * prior) / (total_w + prior) >= 1.0:
                 scale = 0.0
             if stats[g, SETTLED] > 0:  # settled: it no longer adapts (a = 1)
                 scale = 0.0
@@ -592,7 +596,7 @@ def draw_round(
                     if gcells is not None:
                         if lam > 0:
                             pm2 = prior_m2 * group_factor(gcells, sg * pixels_per_slot + q - g * pixels_per_slot, gcurrent[sg], vbar, lam)
-                    a = efficient_acceptance(cells, q, current[g], scale, pm2, inv_pred, prior, floor_)
+                    a = efficient_acceptance(cells, q, current[g], scale, pm2, inv_pred, total_w, prior, floor_)
             elif rule_kind == PAPER:
                 for level in range(levels):
                     q = map_record(g, level, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)

@@ -21,13 +21,16 @@ Two acceptance rules:
   point's average second moment and E its irradiance, both estimated without bias from the
   point's own traced rays whatever acceptance they had (so there is no feedback loop through
   the running variance of the adapted estimator, and rejection cannot run away). ``M2_j`` gets a prior of ``prior``
-  pseudo-rays of the average: ``(sum_j u^2 + prior M2) / (t_j + prior)``, so a cell that has only
+  pseudo-rays of the average, each scaled by the cell's predicted second moment per candidate
+  over the point's (``rho_j``, see :func:`_efficient_acceptance`):
+  ``(sum_j u^2 + prior M2 rho_j) / (t_j + prior)``, so a cell that has only
   returned darkness is rejected gradually (``a`` falls as ``sqrt(prior / (t_j + prior))``), a cell with
   average returns (what importance sampling aims for) is never rejected, and partly visible
   cells (penumbrae, a sun behind an edge) keep ``a`` near 1, and so does every cell of a point
   whose base estimate already has a low relative variance. A point that has seen only darkness
   so far rejects its cells the same way (``a = sqrt((1 + c) prior / (t_j + prior))``): a sun behind
   a wall is not traced 200 times before the first sky ray through a window comes back.
+  A cell holding nearly all of the point's predicted light keeps ``a >= S_j^8`` (``S_j`` its share).
   Acceptance never drops below ``floor``.
 """
 
@@ -124,23 +127,32 @@ def _efficient_acceptance(
     scale: torch.Tensor,
     predicted_u2: torch.Tensor,
     inv_predicted: torch.Tensor,
+    total_w: torch.Tensor,
     floor: float,
     prior: float,
 ) -> torch.Tensor:
-    """``a = clamp(max(scale sqrt(M2_j), P_j^2), floor, 1)`` per candidate.
+    """``a = clamp(max(scale sqrt(M2_j), S_j^8), floor, 1)`` per candidate.
 
-    ``M2_j = (sum u^2 / a + prior M2) / (sum 1 / a + prior)`` is the cell's second moment with the
-    prior, ``P_j`` its share of the second moment the base predicts for the point (of the rays'
-    unoccluded values): a cell expected to hold nearly all the light (a one-pixel sun) is never
-    rejected much, since when one cell holds all the variance V(a) C(a) falls monotonically up to
-    a = 1, whatever it has returned so far.
+    ``M2_j = (sum u^2 / a + prior M2 rho_j) / (sum 1 / a + prior)`` is the cell's second moment
+    with a prior of ``prior`` pseudo-rays, each the point's average second moment ``M2`` scaled by
+    ``rho_j = (S_j T + prior) / (t_j + prior)``, the cell's predicted second moment per candidate
+    over the point's (shrunk to 1 by ``prior`` pseudo-rays): ``S_j`` is the cell's share of the
+    second moment the base predicts for the point (the rays' unoccluded values), ``t_j`` its
+    ``sum 1 / a`` and ``T`` the point's. A cell whose rays would be bright if they came back
+    (a sun under a cosine or MIS base) is rejected more slowly than a dim one with the same
+    evidence of darkness. A cell expected to hold nearly all the light is never rejected much,
+    ``a >= S_j^8``: when one cell holds all the variance V(a) C(a) falls monotonically up to
+    a = 1, whatever it has returned so far (a one-pixel sun that a point has not yet seen past
+    an edge); the 8th power leaves cells holding a part of it (the few cells of a disc sun, 0.2-0.5 each)
+    to their evidence.
 
     Args:
         pix: (N,) int64 map cell of each candidate; slot: (N,) int64 map of each candidate.
         epoch, sum_u2, sum_w: (slots * 2 h^2,) one-level map channels (``sum u^2 / a``,
             ``sum 1 / a`` of the traced rays per cell); current: (slots,) int32.
         predicted_u2: (slots * 2 h^2,) ``sum u_pred^2 / a`` per cell, ``u_pred`` the value the ray
-            would have had unoccluded; inv_predicted: (slots,) ``1 / sum u_pred^2 / a`` per point.
+            would have had unoccluded; inv_predicted: (slots,) ``1 / sum u_pred^2 / a`` per point;
+            total_w: (slots,) ``sum 1 / a`` per point.
         prior_m2: (N,) float64 ``prior * M2`` of each candidate's point (times its group factor);
             scale: (slots,) float64 ``sqrt(cost / var)`` (0: no roulette).
         floor, prior: the rule's parameters.
@@ -153,7 +165,11 @@ def _efficient_acceptance(
     t = torch.where(filled, sum_w[pix], 0.0)  # estimated candidates in the cell
     k = scale[slot]
     share = torch.where(filled, predicted_u2[pix], 0.0) * inv_predicted[slot]  # of the predicted M2
-    a = torch.maximum(k * torch.sqrt((s2 + prior_m2) / (t + prior)), share * share).clamp(floor, 1.0)
+    rho = (share * total_w[slot] + prior) / (t + prior)
+    guard = share * share
+    guard = guard * guard
+    guard = guard * guard  # S_j^8
+    a = torch.maximum(k * torch.sqrt((s2 + prior_m2 * rho) / (t + prior)), guard).clamp(floor, 1.0)
     return torch.where(k > 0, a, 1.0)
 
 
@@ -251,7 +267,7 @@ class EfficiencyRule:
             prior_m2 = prior_m2 * self._group_factor(slots, pixels[0])
         return _efficient_acceptance(
             pixels[0], slots, m.epoch, m.current, m.sum_rw, m.sum_w,
-            prior_m2, scale, m.extra[0], 1.0 / self.m2_predicted.clamp_min(1e-300),
+            prior_m2, scale, m.extra[0], 1.0 / self.m2_predicted.clamp_min(1e-300), self.inv_a,
             self.floor, self.prior,
         )
 
