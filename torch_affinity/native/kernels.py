@@ -757,7 +757,7 @@ def update_round(
                 add_to_group(gcells, gtot, gcurrent, sg, sg * pixels_per_slot + q - g * pixels_per_slot, v, inv_a)
             if pilot:  # a pilot ray teaches the group only
                 continue
-            stats[g, VISIBLE] += v * inv_a
+            stats[g, VISIBLE] += (v if want > 0 else 1.0) * inv_a  # nothing predicted: nothing occluded
             if got < want:
                 stats[g, DIMMED] += 1.0
             bw = ray_bw[r]

@@ -299,7 +299,7 @@ class EfficiencyRule:
         self._round = (slots, feedback.pixels[:, learning])
         w = 1.0 / a
         v = ratio_of(got, want).clamp(max=1.0)
-        self.visible.index_add_(0, slots, v * w)
+        self.visible.index_add_(0, slots, torch.where(want > 0, v, 1.0) * w)  # nothing predicted: nothing occluded
         self.map.update(slots, None, u * u, w, feedback.pixels[:, learning], extra=(u_pred * u_pred * w)[None])
         if self.share and slots.numel():
             self._add_to_groups(slots, feedback.pixels[0, learning], v, w)
