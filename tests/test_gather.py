@@ -126,6 +126,41 @@ def test_rays_below_the_horizon_are_counted_not_traced() -> None:
     assert abs(frac - 0.5) < 4 * math.sqrt(0.25 / 20000)
 
 
+@pytest.mark.parametrize("engine", ["native", "torch"])
+@pytest.mark.parametrize("name", ["cosine", "mis", "affinity-cosine"])
+def test_rays_toward_black_pixels_are_counted_not_traced_unless_a_mesh_emits(name: str, engine: str) -> None:
+    """A ray toward a black pixel carries nothing whatever it hits when no mesh emits: it counts as
+    a candidate of value 0 without being traced, so exactly the rays toward the hot pixel are
+    traced (counted here from the sampler's own candidates). With an emitting mesh every ray in
+    the support is traced (it may hit the emitter). Both estimates stay unbiased."""
+    from torch_affinity.samplers import make
+
+    env = ta.EnvironmentMap(hot_pixel_map(H_HOT, ROW, COL, 1e6))
+    sampler = ta.AffinitySampler(ta.CosineSampler(env)) if name == "affinity-cosine" else make(name, env)
+    base = sampler.base if name == "affinity-cosine" else sampler
+    P, M, seed = 300, 256, 11
+    pos, nrm = up_points(P)
+    u = ta.HaltonSequence(base.dims, seed).sample(torch.arange(P), torch.zeros(P, dtype=torch.int64), M).reshape(-1, base.dims)
+    rec = base.sample(u, nrm.to(torch.float64).repeat_interleave(M, 0))
+    lit = ((rec.weight > 0) & (rec.Le > 0).any(1)).reshape(P, M).sum(1)
+    inside = (rec.weight > 0).reshape(P, M).sum(1)
+    assert bool((lit < inside).all())  # most of the support looks at the black sky
+    far = trimesh.creation.box(extents=(0.2, 0.2, 0.2), transform=trimesh.transformations.translation_matrix((0.0, 0.0, -5.0)))
+    ref = 1e6 * pixel_cosine_integral(H_HOT, W_HOT, ROW)
+    dark = ta.gather_irradiance(ta.Scene.from_trimesh([far]), pos, nrm, sampler, M, seed=seed, engine=engine)
+    if name == "affinity-cosine":
+        assert bool((dark.traced <= lit).all())
+    else:
+        assert torch.equal(dark.traced, lit)
+    emitting = ta.Scene.from_trimesh([far], radiance=np.array([[1.0, 1.0, 1.0]]))  # below the horizon: never hit
+    bright = ta.gather_irradiance(emitting, pos, nrm, sampler, M, seed=seed, engine=engine)
+    if name != "affinity-cosine":
+        assert torch.equal(bright.traced, inside)
+        torch.testing.assert_close(bright.irradiance, dark.irradiance, rtol=1e-12, atol=0)  # the same values, more rays
+    for r in (dark, bright):
+        assert_unbiased(r.irradiance, ref, z_max=4.0, what=f"black sky, {name}, {engine}")
+
+
 class TestShadowEdge:
     """Points across a sphere's shadow edge on a 200-unit ground plane, lit by one hot pixel."""
 

@@ -118,17 +118,30 @@ class Moments:
         return mean, var
 
 
-def traced_rays(weight: torch.Tensor, groups: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
-    """The rays to trace, those of positive weight, and their number in each group.
+def dark_rays(scene: Scene | None, Le: torch.Tensor) -> torch.Tensor | None:
+    """Rays (N,) bool whose value is 0 whatever they hit: toward a black pixel (``Le`` (N, 3) all
+    zero) in a scene without emitting meshes. They count as candidates of value 0 and are not
+    traced (the estimate is the same). ``None`` when every ray may carry light (an emitting mesh)."""
+    if scene is not None and scene.emissive:
+        return None
+    return (Le == 0).all(1)
+
+
+def traced_rays(weight: torch.Tensor, groups: int = 1, dark: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rays to trace, those of positive weight (and not ``dark``), and their number in each group.
 
     Args:
         weight: (N,) float64 Monte Carlo weights.
         groups: the rays form this many equal consecutive groups (e.g. one per point).
+        dark: (N,) bool rays known to carry nothing (:func:`dark_rays`), or ``None``.
 
     Returns:
         ``(idx, counts)``: (n,) int64 increasing ray indices, (groups,) int64 traced rays per group.
     """
-    idx = np.flatnonzero(weight.numpy() > 0)
+    mask = weight.numpy() > 0
+    if dark is not None:
+        mask &= ~dark.numpy()
+    idx = np.flatnonzero(mask)
     bounds = np.searchsorted(idx, np.arange(groups + 1) * (weight.shape[0] // max(groups, 1)))
     return torch.from_numpy(idx), torch.from_numpy(np.diff(bounds))
 

@@ -19,7 +19,7 @@ import time
 import torch
 
 from .envmap import luminance
-from .estimator import PROGRESS_CANDIDATES, GatherResult, Moments, progress_bar, shade, traced_directions, traced_origins, traced_rays
+from .estimator import PROGRESS_CANDIDATES, GatherResult, Moments, dark_rays, progress_bar, shade, traced_directions, traced_origins, traced_rays
 from .samplers.affinity import SHARE_PILOT_SEED, AffinitySampler
 from .samplers.base import DirectionSampler, Feedback
 from .samplers.record import DirectionSample
@@ -62,7 +62,7 @@ def gather_tiles(
                 m = min(chunk, M - c0)
                 u = seq.sample(rows, torch.full_like(rows, c0), m).reshape(-1, sampler.dims)  # (R*m, dims)
                 rec = sampler.sample(u, normals[rows, None].expand(R, m, 3).reshape(-1, 3))  # R*m*S rays
-                idx, counts = traced_rays(rec.weight, R)
+                idx, counts = traced_rays(rec.weight, R, dark_rays(scene, rec.Le))
                 o, d = traced_origins(origins[rows], counts), traced_directions(rec.wi, idx)
                 Le, weight = shade(scene, idx, o, d, rec.Le, rec.weight)
                 moments.add(rows, Le.view(R, m, S, 3), weight.view(R, m, S))
@@ -85,7 +85,7 @@ def _pilot(
     rec = sampler.base.sample(u, normals[rows, None].expand(R, count, 3).reshape(-1, 3))
     slots = torch.arange(R).repeat_interleave(count)
     weight = torch.where(rec.weight > 0, rec.weight, 0.0)
-    idx, counts = traced_rays(weight, R)
+    idx, counts = traced_rays(weight, R, dark_rays(scene, rec.Le))
     L, w = shade(scene, idx, traced_origins(origins[rows], counts), traced_directions(rec.wi, idx), rec.Le, weight)
     kept = DirectionSample(rec.wi[idx], rec.pdf[idx], rec.weight[idx], rec.Le[idx], None if rec.pixel is None else rec.pixel[idx])
     pixels = sampler.rule.pixels(slots[idx], kept)
@@ -192,6 +192,9 @@ def gather_rounds(
                 else:
                     a = torch.ones_like(rec.weight)
                     keep = rec.weight > 0
+                dark = dark_rays(scene, rec.Le)
+                if dark is not None:  # value 0 whatever they hit: counted, not traced
+                    keep &= ~dark
                 keep = keep.reshape(A, K)
                 if budget == "candidates":
                     counted = j[None] < (goal[active] - done[active])[:, None]

@@ -375,6 +375,7 @@ def run(
             rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
             *shared,
             ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
+            not emissive,
         )
         if n < 0:
             raise RuntimeError("internal error: an acceptance probability is not in (0, 1]; please report it")

@@ -405,7 +405,7 @@ def draw_round(
     point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
     rule_kind, current, cells, stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
     share, share_w, gcells, gtot, gcurrent,
-    ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
+    ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark,
 ):
     """One round of K candidates for every active slot of a group: numbers, base sample,
     support test, acceptance, roulette, and append of the kept rays.
@@ -455,6 +455,8 @@ def draw_round(
             acceptance, predicted radiance).
         counted: (G,) int64 output, candidates counted this round per slot; first_ray: (G,)
             int64 output, the buffer index of the slot's candidate 0 (-1: not traced).
+        skip_dark: whether a candidate toward a black pixel is counted without a ray (no
+            emitting mesh: its value is 0 whatever it hits; ``estimator.dark_rays``).
 
     Returns:
         Rays written to the buffers; -1 if an acceptance is not in (0, 1] (NaN included).
@@ -584,6 +586,9 @@ def draw_round(
                 continue  # outside the BSDF support (or nothing to sample): counted, not traced
             if er < 0:
                 er, ec = env_pixel(x, y, z, R, H, W)
+            pix = er * W + ec
+            if skip_dark and rgb[pix, 0] == 0 and rgb[pix, 1] == 0 and rgb[pix, 2] == 0:
+                continue  # value 0 whatever it hits: counted, not traced
             theta, phi = 0.0, 0.0
             if fine_levels:
                 theta, phi = map_angles(x, y, z, R)
@@ -617,7 +622,6 @@ def draw_round(
             # Kept: append the ray.
             if j == 0:
                 first_ray[g] = n_rays
-            pix = er * W + ec
             ray_slot[n_rays] = g
             ray_o[n_rays, 0] = ox
             ray_o[n_rays, 1] = oy
