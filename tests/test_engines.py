@@ -118,6 +118,26 @@ def test_independent_of_threads_and_groups(room, threads: int, group: int) -> No
     assert torch.equal(ref.traced, got.traced) and torch.equal(ref.candidates, got.candidates)
 
 
+def test_kept_workspaces_give_the_same_results(room, shadow) -> None:
+    """The native engine keeps its group workspaces (maps, ray buffers) between gathers: a
+    gather after others of the same and of other shapes (sharing, another map, another scene)
+    is bit-identical to the first, and a settled group's base passes (the rule switched off)
+    give the torch engine's answers."""
+    scene = room.scene()
+    made = samplers(room.env)
+    first = ta.gather_irradiance(scene, room.positions, room.normals, made["efficient(env)"](), 128, seed=9)
+    ta.gather_irradiance(shadow.scene(), shadow.positions, shadow.normals, samplers(shadow.env)["efficient(env)"](), 64, seed=3)
+    for other in ("paper(env)", "env", "efficient(mis)", "efficient(env)"):  # the last two: the same workspace shape
+        ta.gather_irradiance(scene, room.positions, room.normals, made[other](), 128, seed=3)
+    again = ta.gather_irradiance(scene, room.positions, room.normals, made["efficient(env)"](), 128, seed=9)
+    assert torch.equal(first.irradiance, again.irradiance) and torch.equal(first.variance, again.variance)
+    assert torch.equal(first.traced, again.traced)
+    sky = scenes.open_sky(points_per_side=8, env_height=32)
+    sampler = ta.AffinitySampler(ta.EnvironmentSampler(sky.env))  # every point settles after its first round
+    native_r = ta.gather_irradiance(sky.scene(), sky.positions, sky.normals, sampler, 256, seed=2, engine="native")
+    assert_same(native_r, ta.gather_irradiance(sky.scene(), sky.positions, sky.normals, sampler, 256, seed=2, engine="torch"))
+
+
 def test_per_point_budgets_and_predicted(room) -> None:
     scene = room.scene()
     budgets = torch.arange(len(room.positions)) % 37 + 1

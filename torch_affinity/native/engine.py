@@ -188,7 +188,7 @@ def _announce_compilation() -> None:
 
 
 class _Workspace:
-    """One thread's reusable group buffers: maps cleared by an epoch bump, ray buffers."""
+    """Reusable group buffers (kept between gathers): maps cleared by an epoch bump, ray buffers."""
 
     def __init__(self, group: int, pixels: int, rays: int, share: int = 0) -> None:
         self.current = np.zeros(group, np.float64)
@@ -214,6 +214,40 @@ class _Workspace:
         self.gcurrent = np.zeros(groups, np.float64)
         self.gcells = np.zeros((groups * pixels if share else 1, 3), np.float64)
         self.gtot = np.zeros((groups, 2), np.float64)
+
+
+KEPT_WORKSPACE_SHAPES = 2
+"""Workspace shapes kept between gathers (about 10 MB a thread for the default map)."""
+
+KEPT_WORKSPACE_BYTES = 1 << 26
+"""Largest maps a kept workspace may hold (bigger ones are freed after their gather)."""
+
+_free_workspaces: dict[tuple[int, int, int, int], list[_Workspace]] = {}
+_workspaces_lock = threading.Lock()
+
+
+def _take_workspace(shape: tuple[int, int, int, int]) -> _Workspace:
+    """A workspace of ``shape`` (group, pixels, rays, share): a free one kept from an earlier
+    group or gather (its maps are emptied by the epoch bumps, and its pages are already mapped:
+    a new one faults in about 2,000 pages of maps on first use), else a new one."""
+    with _workspaces_lock:
+        free = _free_workspaces.get(shape)
+        if free:
+            return free.pop()
+    return _Workspace(*shape)
+
+
+def _give_back(shape: tuple[int, int, int, int], ws: _Workspace) -> None:
+    """Keep ``ws`` for a later group or gather (at most :data:`KEPT_WORKSPACE_SHAPES` shapes, and
+    maps of at most :data:`KEPT_WORKSPACE_BYTES`)."""
+    if ws.cells.nbytes + ws.gcells.nbytes > KEPT_WORKSPACE_BYTES:
+        return
+    with _workspaces_lock:
+        if shape not in _free_workspaces:
+            while len(_free_workspaces) >= KEPT_WORKSPACE_SHAPES:
+                del _free_workspaces[next(iter(_free_workspaces))]
+            _free_workspaces[shape] = []
+        _free_workspaces[shape].append(ws)
 
 
 @dataclass
@@ -358,13 +392,13 @@ def run(
         def trace(o: np.ndarray, d: np.ndarray) -> np.ndarray:
             return embree.run(o, d, query=query)
 
-    local = threading.local()
     lock = threading.Lock()
     buffer_round = max(settled_round, pilot_k)
     no_hit = np.full(group * buffer_round, -1, np.int32)
 
-    def one_round(points, active, k, budget, goal, limit, done, totals, keys, stats, current, ws, shared, shared_maps, pilot):
-        """Draw a round of ``k`` candidates for the group's active slots, trace them, fold them in.
+    def one_round(points, active, k, budget, goal, limit, done, totals, keys, stats, current, ws, shared, shared_maps, pilot, kind):
+        """Draw a round of ``k`` candidates for the group's active slots, trace them, fold them in,
+        with the rule ``kind`` (the base's, ``NO_RULE``, once every slot has settled).
         Returns ``(rays, slots still active, seconds of the three passes)``."""
         t0 = time.perf_counter()
         n = K.draw_round(
@@ -372,7 +406,7 @@ def run(
             seq_kind, keys, halton_table, base.kind, base.fraction,
             marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
             *prod,
-            rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
+            kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
             *shared,
             ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
             not emissive,
@@ -386,17 +420,23 @@ def run(
             points, active, budget, goal, limit, n, hit, emissive, face_radiance,
             ws.ray_slot, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
             totals.count, totals.shift, totals.sum1, totals.sum2, totals.traced, done,
-            rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.row_terms, rule.col_cells, rule.nested, R,
+            kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.row_terms, rule.col_cells, rule.nested, R,
             ws.traced_here, ws.check, *shared_maps, pilot,
         )
         if still < 0:
             raise ValueError("ratings must be finite and non-negative")
         return n, still, (t1 - t0, t2 - t1, time.perf_counter() - t2)
 
+    ws_shape = (group, pixels, group * buffer_round, share)
+
     def run_group(g0: int) -> int:
-        ws = getattr(local, "ws", None)
-        if ws is None:
-            ws = local.ws = _Workspace(group, pixels, group * buffer_round, share)
+        ws = _take_workspace(ws_shape)
+        try:
+            return group_rounds(g0, ws)
+        finally:
+            _give_back(ws_shape, ws)
+
+    def group_rounds(g0: int, ws: _Workspace) -> int:
         points = np.arange(g0, min(P, g0 + group), dtype=np.int64)
         G = len(points)
         current = ws.current[:G]
@@ -413,20 +453,22 @@ def run(
             pilot_stats[:, K.SETTLED] = 1.0
             one_round(
                 points, np.ones(G, np.bool_), pilot_k, K.CANDIDATES, pilot_goal, pilot_goal, pilot_done, scratch, pilot_keys, pilot_stats, current, ws,
-                shared, shared_maps, True,
+                shared, shared_maps, True, rule.kind,
             )
         active = np.ones(G, np.bool_)
         still = G
+        kind = rule.kind
         clock = [0.0, 0.0, 0.0]
         k = round_size
         while still:
             if stop.is_set():  # another group failed, or the caller was interrupted
                 return 0
             n, still, seconds = one_round(
-                points, active, k, budget, goal_np, limit_np, done, sums, keys, stats, current, ws, shared, shared_maps, False
+                points, active, k, budget, goal_np, limit_np, done, sums, keys, stats, current, ws, shared, shared_maps, False, kind
             )
-            if k < settled_round and bool(stats[active, K.SETTLED].all()):  # a = 1 from now on: the base's rounds
-                k = settled_round
+            if kind == K.EFFICIENT and rule.params[4] >= 0 and bool(stats[active, K.SETTLED].all()):
+                # a = 1 from now on: the base's rounds and passes (the same rays and estimates)
+                k, kind = settled_round, K.NO_RULE
             if progress is not None:
                 progress(n if traced_budget else int(ws.counted[:G].sum()))
             for i, t in enumerate(seconds):
