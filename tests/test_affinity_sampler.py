@@ -221,12 +221,14 @@ POINTS = {
     ("hot_pixel_in_front", "cosine", "efficient"): 400,
 }
 MIN_POINTS = 200
-TRACED_FRACTION_OF = {("hot_pixel_behind", "cosine", "efficient"): 0.99}
-"""Cases rejecting less: the cosine sampler's rays toward the black sky are not traced by anyone
-(their value is known to be 0), so what is left are the hot pixel's, each of which would carry
-the whole of the light (rho_j is large): the efficient rule rejects them slowly (0.984 traced)."""
-MAX_TRACED_FRACTION = {"efficient": 0.96, "paper": 0.8}  # of the candidates inside the support (the sphere cap, env base: 0.957;
-# its cells under the cap hold the largest cos / p, so the rho prior rejects them slowly)
+TRACED_FRACTION_OF = {("hot_pixel_behind", "cosine", "efficient"): 0.99, ("sphere_cap", "env", "efficient"): 0.99}
+"""Cases rejecting less. Hot pixel, cosine base: the rays toward the black sky are not traced by
+anyone (their value is known to be 0), so what is left are the hot pixel's, each of which would
+carry the whole of the light (rho_j is large): the efficient rule rejects them slowly (0.984
+traced). Sphere cap, environment base on a constant map: the hidden cells around the zenith hold
+the largest cos / p (rho_j up to 3, above BRIGHT_CELL), so their prior is optimistic (0.980
+traced: still about 4,000 rejected candidates)."""
+MAX_TRACED_FRACTION = {"efficient": 0.95, "paper": 0.8}  # of the candidates inside the support
 
 
 def matrix_params():
@@ -258,10 +260,11 @@ def test_unbiased_with_candidate_budget(case_name: str, base: str, rule: str) ->
         assert fraction < limit, f"{what}: traced {fraction:.3f} of the candidates in the support: no real rejection"
 
 
-def efficient_a(s2: list[float], t: list[float], predicted: list[float], point_t: float, floor: float = 0.01) -> torch.Tensor:
+def efficient_a(s2: list[float], t: list[float], predicted: list[float], point_t: float, floor: float = 0.01, visible: float = 1.0) -> torch.Tensor:
     """The efficient rule's acceptance of one candidate in each of a dark point's cells (M2 = var = 1,
     prior 1, cost 1.25): cell sums ``s2`` (sum u^2 / a), ``t`` (sum 1 / a), ``predicted``
-    (sum u_pred^2 / a, over a point total of 1) and the point's ``sum 1 / a``."""
+    (sum u_pred^2 / a, over a point total of 1), the point's ``sum 1 / a`` and its visible share
+    of its predicted second moment."""
     from torch_affinity.samplers.affinity import _efficient_acceptance
 
     n = len(t)
@@ -270,7 +273,7 @@ def efficient_a(s2: list[float], t: list[float], predicted: list[float], point_t
     return _efficient_acceptance(
         torch.arange(n), zero, torch.ones(n, dtype=torch.int32), torch.ones(1, dtype=torch.int32), torch.tensor(s2, **f64),
         torch.tensor(t, **f64), torch.ones(n, **f64), torch.full((1,), math.sqrt(1.25), **f64), torch.tensor(predicted, **f64),
-        torch.ones(1, **f64), torch.full((1,), point_t, **f64), floor, 1.0,
+        torch.ones(1, **f64), torch.full((1,), point_t, **f64), torch.full((1,), visible, **f64), floor, 1.0,
     )
 
 
@@ -287,6 +290,23 @@ def test_efficient_acceptance_prior_follows_the_predicted_moment_and_guards_a_do
     whole, half = efficient_a([0.0, 0.0], [100.0, 50.0], [1.0, 0.5], 100.0)
     assert float(whole) == 1.0
     assert float(half) < 0.25 and float(half) == pytest.approx(math.sqrt(1.25 * ((0.5 * 100 + 1) / 51) / 51), rel=1e-12)
+
+
+def test_efficient_acceptance_prior_turns_optimistic_for_bright_cells() -> None:
+    """A point that got back 10% of its predicted second moment: a cell whose rays would carry
+    4x its average per candidate (rho = 4) has its prior moved towards fully visible, by
+    1 - 1.5 / rho of the way (so a penumbra point keeps tracing a sun it has not seen yet); a cell
+    at rho <= 1.5 keeps the point's average visibility (unchanged from visible = 1)."""
+    from torch_affinity.samplers.affinity import BRIGHT_CELL
+
+    t, point_t = 20.0, 100.0
+    predicted = [(4.0 * (t + 1) - 1) / point_t, (1.2 * (t + 1) - 1) / point_t]  # rho = 4 and 1.2
+    bright, dim = efficient_a([0.0, 0.0], [t, t], predicted, point_t, visible=0.1)
+    plain_bright, plain_dim = efficient_a([0.0, 0.0], [t, t], predicted, point_t, visible=1.0)
+    assert float(dim) == pytest.approx(float(plain_dim), rel=1e-12)
+    factor = 1.0 + (1.0 / 0.1 - 1.0) * (1.0 - BRIGHT_CELL / 4.0)
+    assert float(bright) == pytest.approx(min(1.0, float(plain_bright) * math.sqrt(factor)), rel=1e-12)
+    assert float(bright) > 2.0 * float(plain_bright)
 
 
 @pytest.mark.parametrize("base", BASES)

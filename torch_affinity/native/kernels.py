@@ -36,6 +36,8 @@ MIX_TOP = 1.0 - 2.0**-53
 MIN_AFFINITY = 1e-6
 ALL_OF = 1.0 - 1e-9
 SHARE_KAPPA = 1.0
+BRIGHT_CELL = 1.5
+MIN_VISIBLE = 1e-3
 LUM_R, LUM_G, LUM_B = 0.2126, 0.7152, 0.0722
 MASK32 = 0xFFFFFFFF
 
@@ -318,7 +320,7 @@ def efficient_terms(stats, g, cost, prior):
 
 
 @_inline
-def efficient_acceptance(cells, q, epoch, scale, prior_m2, inv_pred, total_w, prior, floor_):
+def efficient_acceptance(cells, q, epoch, scale, prior_m2, inv_pred, total_w, visible, prior, floor_):
     """``samplers.affinity._efficient_acceptance`` of map record ``q`` (``scale > 0``)."""
     s2 = 0.0
     t = 0.0
@@ -328,6 +330,7 @@ def efficient_acceptance(cells, q, epoch, scale, prior_m2, inv_pred, total_w, pr
         t = cells[q, 2]
         share = cells[q, 3] * inv_pred
     rho = (share * total_w + prior) / (t + prior)
+    rho = rho * (1.0 + (1.0 / visible - 1.0) * clamp(1.0 - BRIGHT_CELL / rho, 0.0, 1.0))
     a = scale * math.sqrt((s2 + prior_m2 * rho) / (t + prior))
     guard = share * share
     guard = guard * guard
@@ -511,6 +514,8 @@ def draw_round(
             # rounding), so a >= scale sqrt(f_min prior_m2 prior) / (total + prior): when that
             # is >= 1 every acceptance of the round is exactly 1 (no map lookup needed).
             total_w = stats[g, 4]
+            mp = stats[g, 3]
+            visible = clamp(stats[g, 2] / (mp if mp > 1e-300 else 1e-300), MIN_VISIBLE, 1.0)
             f_min = 1.0 - 1e-9
             if gcells is not None:
                 if lam > 0:
@@ -601,7 +606,7 @@ def draw_round(
                     if gcells is not None:
                         if lam > 0:
                             pm2 = prior_m2 * group_factor(gcells, sg * pixels_per_slot + q - g * pixels_per_slot, gcurrent[sg], vbar, lam)
-                    a = efficient_acceptance(cells, q, current[g], scale, pm2, inv_pred, total_w, prior, floor_)
+                    a = efficient_acceptance(cells, q, current[g], scale, pm2, inv_pred, total_w, visible, prior, floor_)
             elif rule_kind == PAPER:
                 for level in range(levels):
                     q = map_record(g, level, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)

@@ -59,6 +59,13 @@ Measured against 2 and 4 (the earlier default): the same gain in the shadow, clu
 and the one-pixel sun, more in the rooms at equal traced rays (1.61x -> 1.79x, 1.71x -> 1.96x)
 with a better worst decile (1.13 -> 1.17, 1.59 -> 1.78)."""
 
+BRIGHT_CELL = 1.5
+"""``rho_j`` (a cell's predicted second moment per candidate over its point's) above which the
+cell's prior turns optimistic (see :func:`_efficient_acceptance`)."""
+
+MIN_VISIBLE = 1e-3
+"""Smallest visible share of a point's predicted second moment the optimistic prior divides by."""
+
 SETTLE_CANDIDATES = 16
 """Fewest candidates after which a point that has seen no dimmed ray settles (``adapt="auto"``):
 a direction set occluded half the time goes unseen by 16 rays with probability 2^-16."""
@@ -128,6 +135,7 @@ def _efficient_acceptance(
     predicted_u2: torch.Tensor,
     inv_predicted: torch.Tensor,
     total_w: torch.Tensor,
+    visible: torch.Tensor,
     floor: float,
     prior: float,
 ) -> torch.Tensor:
@@ -140,7 +148,13 @@ def _efficient_acceptance(
     second moment the base predicts for the point (the rays' unoccluded values), ``t_j`` its
     ``sum 1 / a`` and ``T`` the point's. A cell whose rays would be bright if they came back
     (a sun under a cosine or MIS base) is rejected more slowly than a dim one with the same
-    evidence of darkness. A cell expected to hold nearly all the light is never rejected much,
+    evidence of darkness. The prior assumes the cell is as visible as the point is on average
+    (``v``, the share of its predicted second moment that came back); for a cell brighter than
+    :data:`BRIGHT_CELL` times the average it moves towards fully visible,
+    ``rho_j (1 + (1 / v - 1) clamp(1 - BRIGHT_CELL / rho_j, 0, 1))``: a point at the sun's
+    penumbra that has not yet seen the sun keeps tracing it (rejecting such a cell's one lit
+    ray would cost the most), while under an environment sampler (``rho_j`` near 1 everywhere)
+    nothing changes. A cell expected to hold nearly all the light is never rejected much,
     ``a >= S_j^8``: when one cell holds all the variance V(a) C(a) falls monotonically up to
     a = 1, whatever it has returned so far (a one-pixel sun that a point has not yet seen past
     an edge); the 8th power leaves cells holding a part of it (the few cells of a disc sun, 0.2-0.5 each)
@@ -152,7 +166,8 @@ def _efficient_acceptance(
             ``sum 1 / a`` of the traced rays per cell); current: (slots,) int32.
         predicted_u2: (slots * 2 h^2,) ``sum u_pred^2 / a`` per cell, ``u_pred`` the value the ray
             would have had unoccluded; inv_predicted: (slots,) ``1 / sum u_pred^2 / a`` per point;
-            total_w: (slots,) ``sum 1 / a`` per point.
+            total_w: (slots,) ``sum 1 / a`` per point; visible: (slots,) ``v`` per point, in
+            ``[MIN_VISIBLE, 1]``.
         prior_m2: (N,) float64 ``prior * M2`` of each candidate's point (times its group factor);
             scale: (slots,) float64 ``sqrt(cost / var)`` (0: no roulette).
         floor, prior: the rule's parameters.
@@ -166,6 +181,7 @@ def _efficient_acceptance(
     k = scale[slot]
     share = torch.where(filled, predicted_u2[pix], 0.0) * inv_predicted[slot]  # of the predicted M2
     rho = (share * total_w[slot] + prior) / (t + prior)
+    rho = rho * (1.0 + (1.0 / visible[slot] - 1.0) * (1.0 - BRIGHT_CELL / rho).clamp(0.0, 1.0))
     guard = share * share
     guard = guard * guard
     guard = guard * guard  # S_j^8
@@ -268,7 +284,7 @@ class EfficiencyRule:
         return _efficient_acceptance(
             pixels[0], slots, m.epoch, m.current, m.sum_rw, m.sum_w,
             prior_m2, scale, m.extra[0], 1.0 / self.m2_predicted.clamp_min(1e-300), self.inv_a,
-            self.floor, self.prior,
+            (self.m2_sum / self.m2_predicted.clamp_min(1e-300)).clamp(MIN_VISIBLE, 1.0), self.floor, self.prior,
         )
 
     def _group_pixels(self, slots: torch.Tensor, pix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
