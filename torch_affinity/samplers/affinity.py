@@ -278,13 +278,14 @@ class EfficiencyRule:
         var = torch.where(dark, 1.0, var)
         scale = torch.where((var > 0) & ~self.settled, (self.cost / var.clamp_min(1e-300)).sqrt(), torch.zeros_like(var))
         m = self.map
+        predicted = self.m2_predicted.clamp_min(1e-300)
         prior_m2 = (self.prior * m2)[slots]
         if self.share:
             prior_m2 = prior_m2 * self._group_factor(slots, pixels[0])
         return _efficient_acceptance(
             pixels[0], slots, m.epoch, m.current, m.sum_rw, m.sum_w,
-            prior_m2, scale, m.extra[0], 1.0 / self.m2_predicted.clamp_min(1e-300), self.inv_a,
-            (self.m2_sum / self.m2_predicted.clamp_min(1e-300)).clamp(MIN_VISIBLE, 1.0), self.floor, self.prior,
+            prior_m2, scale, m.extra[0], 1.0 / predicted, self.inv_a,
+            (self.m2_sum / predicted).clamp(MIN_VISIBLE, 1.0), self.floor, self.prior,
         )
 
     def _group_pixels(self, slots: torch.Tensor, pix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
