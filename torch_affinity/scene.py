@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -105,6 +106,8 @@ class Scene:
         self.radiance = torch.from_numpy(radiance)
         self.emissive = bool((radiance > 0).any())
         self._face_radiance = self.radiance[torch.from_numpy(self.mesh_ids)]
+        self._native = None  # the native engine's Embree scene, built on first use
+        self._native_lock = threading.Lock()
         self._embree = rtcore_scene.EmbreeScene()
         TriangleMesh(self._embree, vertices, faces)
         self.threads = max(1, threads or os.cpu_count() or 1)
@@ -170,6 +173,20 @@ class Scene:
             return cls.from_trimesh(geometry, radiance, threads)
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from None
+
+    def native_embree(self):
+        """The same triangles as an Embree scene the native engine queries from compiled code
+        (:class:`~torch_affinity.native.embree.EmbreeScene`), built on first use and kept.
+
+        Raises:
+            RuntimeError: Embree's library cannot be loaded.
+        """
+        with self._native_lock:
+            if self._native is None:
+                from .native.embree import EmbreeScene
+
+                self._native = EmbreeScene(self.vertices, self.faces)
+            return self._native
 
     @property
     def n_triangles(self) -> int:

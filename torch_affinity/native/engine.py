@@ -1,9 +1,10 @@
 """The native engine: fixed groups of points, each run through all of its rounds by one thread.
 
-Per group and round: one fused pass draws every active point's candidates and appends the kept
-rays (:func:`~torch_affinity.native.kernels.draw_round`), one Embree query traces them, one fused
-pass folds the answers into the moments and the acceptance rule's state
-(:func:`~torch_affinity.native.kernels.update_round`). A point's numbers, acceptance and sums
+A group runs in one call of the compiled loop (:func:`~torch_affinity.native.kernels.run_rounds`),
+without the GIL. Per round: one fused pass draws every active point's candidates and appends the
+kept rays (:func:`~torch_affinity.native.kernels.draw_round`), Embree traces them from the same
+compiled code (:mod:`~torch_affinity.native.embree`), one fused pass folds the answers into the
+moments and the acceptance rule's state (:func:`~torch_affinity.native.kernels.update_round`). A point's numbers, acceptance and sums
 depend on nothing but its own rays, so results are identical for any group size and thread
 count; the arithmetic repeats the torch reference's (``engine="torch"``), so both engines make
 the same decisions (see ``docs/design.md``, "Engines").
@@ -14,7 +15,6 @@ from __future__ import annotations
 import os
 import sys
 import threading
-import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -32,6 +32,7 @@ from ..samplers.product import ProductSampler
 from ..scene import Scene
 from ..sequences import ROULETTE_STREAM, HaltonSequence, stream_key
 from ..validation import MEMORY_LIMIT
+from . import embree as E
 from . import kernels as K
 
 DEFAULT_GROUP = 128
@@ -42,6 +43,10 @@ BUFFER_RAYS = 1 << 20
 
 MAP_BYTES_PER_THREAD = 1 << 28
 """Most bytes of affinity maps one thread holds (its group's maps); groups shrink for big maps."""
+
+CALL_CANDIDATES = 1 << 18
+"""Candidates of one call of the compiled loop (about 20-50 ms): between calls a worker stops
+when another failed or the caller pressed Ctrl-C, and reports progress."""
 
 HALTON_TABLE = 1 << 16
 """Counters below this read the radical inverses from a table (the values HaltonSequence uses)."""
@@ -206,6 +211,10 @@ class _Workspace:
         self.ray_bw = np.empty(rays, np.float64)
         self.ray_a = np.empty(rays, np.float64)
         self.ray_Le = np.empty((rays, 3), np.float32)
+        self.hit = np.empty(rays, np.int32)
+        self.rayhit = np.zeros(K.RAY_WORDS, np.uint32)
+        self.timespec = np.zeros(2, np.int64)
+        self.seconds = np.zeros(3, np.float64)
         self.counted = np.zeros(group, np.int64)
         self.first_ray = np.zeros(group, np.int64)
         self.traced_here = np.zeros(group, np.int64)
@@ -382,50 +391,38 @@ def run(
     budget = K.TRACED if traced_budget else K.CANDIDATES
 
     if scene is None:
-        emissive, face_radiance, trace = False, np.zeros((1, 3), np.float32), None
+        emissive, face_radiance = False, np.zeros((1, 3), np.float32)
+        scene_ptr, occluded1, intersect1 = 0, E.NO_RAYS, E.NO_RAYS
     else:
         emissive = scene.emissive
         face_radiance = np.ascontiguousarray(scene._face_radiance.numpy(), np.float32)
-        query = "INTERSECT" if emissive else "OCCLUDED"
-        embree = scene._embree
-
-        def trace(o: np.ndarray, d: np.ndarray) -> np.ndarray:
-            return embree.run(o, d, query=query)
-
+        embree = scene.native_embree()
+        scene_ptr, occluded1, intersect1 = embree.scene, embree.occluded1, embree.intersect1
+    timed = timings is not None
+    clock = E.clock()
     lock = threading.Lock()
     buffer_round = max(settled_round, pilot_k)
-    no_hit = np.full(group * buffer_round, -1, np.int32)
 
-    def one_round(points, active, k, budget, goal, limit, done, totals, keys, stats, current, ws, shared, shared_maps, pilot, kind):
-        """Draw a round of ``k`` candidates for the group's active slots, trace them, fold them in,
-        with the rule ``kind`` (the base's, ``NO_RULE``, once every slot has settled).
-        Returns ``(rays, slots still active, seconds of the three passes)``."""
-        t0 = time.perf_counter()
-        n = K.draw_round(
-            points, active, k, budget, goal, limit, done, totals.traced, normals_np, origins_np, ids_np,
+    def rounds(ws, n_rounds, points, active, k, budget, goal, limit, done, totals, keys, stats, current, shared, shared_maps, pilot):
+        """Run at most ``n_rounds`` rounds of ``k`` candidates for the group's active slots in one
+        call of the compiled loop. Returns the slots still active."""
+        still = K.run_rounds(
+            n_rounds, k, settled_round, points, active, budget, goal, limit, done, normals_np, origins_np, ids_np,
             seq_kind, keys, halton_table, base.kind, base.fraction,
             marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
             *prod,
-            kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
+            rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
             *shared,
             ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
             not emissive,
+            totals.count, totals.shift, totals.sum1, totals.sum2, totals.traced, ws.traced_here, ws.check, pilot,
+            emissive, face_radiance, scene_ptr, occluded1, intersect1, ws.hit, ws.rayhit, timed, clock, ws.timespec, ws.seconds,
         )
-        if n < 0:
+        if still == -1:
             raise RuntimeError("internal error: an acceptance probability is not in (0, 1]; please report it")
-        t1 = time.perf_counter()
-        hit = trace(ws.ray_o[:n], ws.ray_d[:n]) if (trace is not None and n) else no_hit[:n]
-        t2 = time.perf_counter()
-        still = K.update_round(
-            points, active, budget, goal, limit, n, hit, emissive, face_radiance,
-            ws.ray_slot, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
-            totals.count, totals.shift, totals.sum1, totals.sum2, totals.traced, done,
-            kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.row_terms, rule.col_cells, rule.nested, R,
-            ws.traced_here, ws.check, *shared_maps, pilot,
-        )
-        if still < 0:
+        if still == -2:
             raise ValueError("ratings must be finite and non-negative")
-        return n, still, (t1 - t0, t2 - t1, time.perf_counter() - t2)
+        return still
 
     ws_shape = (group, pixels, group * buffer_round, share)
 
@@ -451,32 +448,28 @@ def run(
         if pilot_k:  # settled slots (a = 1) drawing from the pilot's stream into scratch sums
             pilot_stats = np.zeros_like(stats)
             pilot_stats[:, K.SETTLED] = 1.0
-            one_round(
-                points, np.ones(G, np.bool_), pilot_k, K.CANDIDATES, pilot_goal, pilot_goal, pilot_done, scratch, pilot_keys, pilot_stats, current, ws,
-                shared, shared_maps, True, rule.kind,
+            rounds(
+                ws, 1, points, np.ones(G, np.bool_), pilot_k, K.CANDIDATES, pilot_goal, pilot_goal, pilot_done, scratch, pilot_keys, pilot_stats, current,
+                shared, shared_maps, True,
             )
+        ws.seconds[:] = 0.0
         active = np.ones(G, np.bool_)
-        still = G
-        kind = rule.kind
-        clock = [0.0, 0.0, 0.0]
-        k = round_size
-        while still:
+        per_call = max(1, CALL_CANDIDATES // (G * round_size))
+        reported = 0
+        while True:
             if stop.is_set():  # another group failed, or the caller was interrupted
                 return 0
-            n, still, seconds = one_round(
-                points, active, k, budget, goal_np, limit_np, done, sums, keys, stats, current, ws, shared, shared_maps, False, kind
-            )
-            if kind == K.EFFICIENT and rule.params[4] >= 0 and bool(stats[active, K.SETTLED].all()):
-                # a = 1 from now on: the base's rounds and passes (the same rays and estimates)
-                k, kind = settled_round, K.NO_RULE
+            still = rounds(ws, per_call, points, active, round_size, budget, goal_np, limit_np, done, sums, keys, stats, current, shared, shared_maps, False)
             if progress is not None:
-                progress(n if traced_budget else int(ws.counted[:G].sum()))
-            for i, t in enumerate(seconds):
-                clock[i] += t
+                total = int(sums.traced[points].sum() if traced_budget else sums.count[points].sum())
+                progress(total - reported)
+                reported = total
+            if not still:
+                break
         if timings is not None:
             with lock:
-                for key, seconds in zip(("draw", "trace", "update"), clock):
-                    timings[key] = timings.get(key, 0.0) + seconds
+                for key, seconds in zip(("draw", "trace", "update"), ws.seconds):
+                    timings[key] = timings.get(key, 0.0) + float(seconds)
         return G
 
     starts = range(0, P, group)

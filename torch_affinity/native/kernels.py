@@ -839,3 +839,122 @@ def update_round(
                 active[g] = n_traced[p] < goal[p] and done[p] < limit[p]
             still += active[g]
     return still
+
+
+RAY_WORDS = 32
+"""32-bit words of a ray-hit scratch buffer: a 16-byte aligned ``RTCRayHit`` (80 bytes) fits."""
+
+NO_HIT = 0xFFFFFFFF  # RTC_INVALID_GEOMETRY_ID
+FAR = 1e37  # the far end of every ray, as embreex sets it
+
+
+@_inline
+def trace_rays(n, ray_o, ray_d, hit, emissive, scene, occluded1, intersect1, rayhit):
+    """Trace the round's ``n`` rays with Embree's single-ray queries into ``hit`` (int32):
+    OCCLUDED 0 hit and -1 free, INTERSECT the primitive id or -1 (embreex's convention), and -1
+    for every ray without a scene (``scene`` 0). ``rayhit``: (:data:`RAY_WORDS`,) uint32 scratch."""
+    if scene == 0:
+        for r in range(n):
+            hit[r] = -1
+        return
+    base = rayhit.ctypes.data
+    address = (base + 15) // 16 * 16
+    w = (address - base) // 4
+    words = rayhit[w:w + 20]
+    f = words.view(np.float32)
+    for r in range(n):
+        f[0], f[1], f[2], f[3] = ray_o[r, 0], ray_o[r, 1], ray_o[r, 2], 0.0
+        f[4], f[5], f[6], f[7] = ray_d[r, 0], ray_d[r, 1], ray_d[r, 2], 0.0
+        f[8] = FAR
+        words[9], words[10], words[11] = MASK32, 0, 0  # mask, id, flags
+        if emissive:
+            words[17], words[18], words[19] = NO_HIT, NO_HIT, NO_HIT  # primID, geomID, instID
+            intersect1(scene, address, 0)
+            hit[r] = -1 if words[17] == NO_HIT else np.int32(words[17])
+        else:
+            occluded1(scene, address, 0)
+            hit[r] = 0 if f[8] < 0.0 else -1  # Embree sets tfar to -inf on a hit
+
+
+@_inline
+def now(clock, timespec):
+    """Seconds of the monotonic clock (``clock_gettime``; timespec: (2,) int64 scratch)."""
+    clock(1, timespec.ctypes.data)
+    return timespec[0] + 1e-9 * timespec[1]
+
+
+@_jit
+def run_rounds(
+    rounds, K, settled_K, points, active, budget, goal, limit, done, normals, origins, ids,
+    seq_kind, keys, halton_table, samp_kind, fraction,
+    marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
+    point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
+    rule_kind, current, cells, stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
+    share, share_w, gcells, gtot, gcurrent,
+    ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark,
+    count, shift, sum1, sum2, n_traced, traced_buffer, check, pilot,
+    emissive, face_radiance, scene, occluded1, intersect1, hit, rayhit, timed, clock, timespec, seconds,
+):
+    """Up to ``rounds`` rounds of a group, until no slot is active: draw (:func:`draw_round`),
+    trace (:func:`trace_rays`), fold in (:func:`update_round`), with no return to Python between
+    rounds. A later call goes on where this one stopped (the state is in the arrays).
+
+    Args:
+        rounds: most rounds to run; K: candidates per slot a round; settled_K: candidates per
+            slot a round once every active slot of the efficient rule has settled (checked
+            before every round but a pilot's; the rule is then :data:`NO_RULE`: a = 1, the same
+            rays and estimates, the base's passes).
+        points .. skip_dark: as in :func:`draw_round`; count .. n_traced, traced_buffer, check,
+            pilot: as in :func:`update_round` (``done`` is both passes').
+        emissive, face_radiance, scene, occluded1, intersect1, rayhit: the trace, as in
+            :func:`trace_rays` and :func:`update_round`; hit: (rays,) int32 scratch.
+        timed: add the seconds of the three passes to ``seconds`` ((3,) float64), read with
+            ``clock`` (``clock_gettime``) into ``timespec`` ((2,) int64 scratch).
+
+    Returns:
+        The slots still active (0: the group is done), -1 when an acceptance probability is
+        not in (0, 1], -2 when a rating is negative or not finite.
+    """
+    still = 1
+    kind = rule_kind
+    for _ in range(rounds):
+        if kind == EFFICIENT and rule_f[4] >= 0 and not pilot:
+            settled = True
+            for g in range(points.shape[0]):
+                if active[g] and stats[g, SETTLED] == 0:
+                    settled = False
+                    break
+            if settled:  # a = 1 from now on: the base's rounds and passes (the same rays and estimates)
+                kind, K = NO_RULE, settled_K
+        t0 = now(clock, timespec) if timed else 0.0
+        n = draw_round(
+            points, active, K, budget, goal, limit, done, n_traced, normals, origins, ids,
+            seq_kind, keys, halton_table, samp_kind, fraction,
+            marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
+            point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
+            kind, current, cells, stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
+            share, share_w, gcells, gtot, gcurrent,
+            ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark,
+        )
+        if n < 0:
+            return -1
+        t1 = now(clock, timespec) if timed else 0.0
+        trace_rays(n, ray_o, ray_d, hit, emissive, scene, occluded1, intersect1, rayhit)
+        t2 = now(clock, timespec) if timed else 0.0
+        still = update_round(
+            points, active, budget, goal, limit, n, hit, emissive, face_radiance,
+            ray_slot, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
+            count, shift, sum1, sum2, n_traced, done,
+            kind, current, cells, stats, rule_f, heights, offsets, row_terms, col_cells, nested, R, traced_buffer, check,
+            share, gcells, gtot, gcurrent, pilot,
+        )
+        if still < 0:
+            return -2
+        if timed:
+            t3 = now(clock, timespec)
+            seconds[0] += t1 - t0
+            seconds[1] += t2 - t1
+            seconds[2] += t3 - t2
+        if still == 0:
+            break
+    return still
