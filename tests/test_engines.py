@@ -268,7 +268,8 @@ def test_big_maps_shrink_the_native_groups() -> None:
     pixels = 2 * 1024 * 1024
     group, round_size = native.work_sizes(128, 10**6, 256, 16, pixels)
     assert group * pixels * 32 <= native.MAP_BYTES_PER_THREAD and group >= 1 and round_size == 16
-    assert native.work_sizes(128, 10**6, 256, 16, 2 * 32 * 32) == (128, 16)  # the default map keeps the default group
+    assert native.work_sizes(128, 10**6, 256, 16, 2 * 32 * 32) == (16, 16)  # the default map: 16 points' maps stay in cache
+    assert native.work_sizes(128, 10**6, 256, 16, 2 * 128 * 128) == (native.MIN_GROUP, 16)
     assert native.work_sizes(128, 10**6, 256, None, 1) == (128, 128)  # no rule: about 16k rays a round
     group, round_size = native.work_sizes(128, 10**6, 10**6, 1 << 16, 1)
     assert group * round_size <= native.BUFFER_RAYS

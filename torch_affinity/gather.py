@@ -134,7 +134,8 @@ def gather_irradiance(
             the native loop cannot run (multi-ray estimators, user-defined samplers or ratings)
             run on the torch engine by default; asking for ``"native"`` with them is an error.
         threads: native worker threads (default: the CPU count); results do not depend on it.
-        group_size: points per native group; results do not depend on it.
+        group_size: most points per native group (fewer when their maps would not stay in
+            cache); results do not depend on it.
         tile_rays: rays per tile of the torch engine (over points, and over the candidates of a
             point whose budget alone exceeds it).
         progress: show a progress bar on stderr when the gather runs longer than about 2 s.

@@ -36,7 +36,15 @@ from . import embree as E
 from . import kernels as K
 
 DEFAULT_GROUP = 128
-"""Points per group: their maps stay in cache, and one Embree call per round covers them all."""
+"""Most points per group (fewer when their maps would not stay in cache: :data:`CACHED_MAP_BYTES`)."""
+
+CACHED_MAP_BYTES = 1 << 20
+"""Maps of one group that stay in a core's L2 cache between rounds (16 points of the default
+map, of 64 kB each): a candidate's map lookup and update then cost about 20 ns less than with
+the maps of 128 points, more than a group's call costs (about 30 us)."""
+
+MIN_GROUP = 8
+"""Fewest points per group that :data:`CACHED_MAP_BYTES` leaves (bigger maps miss the cache anyway)."""
 
 BUFFER_RAYS = 1 << 20
 """Most rays one round of one group may append (the ray buffer of a thread: about 100 MB)."""
@@ -141,8 +149,9 @@ def work_sizes(group_size: int, points: int, most: int, round_size: int | None, 
 
     A round draws at most ``most`` candidates (any point's budget or cap) and, without a rule
     (``round_size`` None: rounds may be cut freely), about 16k rays per group; a group shrinks so
-    that one round's rays fit the ray buffer (:data:`BUFFER_RAYS`) and its maps (``pixels``
-    32-byte cells a point) stay within :data:`MAP_BYTES_PER_THREAD`.
+    that its maps (``pixels`` 32-byte cells a point) stay in cache (:data:`CACHED_MAP_BYTES`,
+    down to :data:`MIN_GROUP` points), one round's rays fit the ray buffer (:data:`BUFFER_RAYS`)
+    and its maps stay within :data:`MAP_BYTES_PER_THREAD`.
 
     Raises:
         ValueError: one point's map alone exceeds the memory limit.
@@ -152,7 +161,7 @@ def work_sizes(group_size: int, points: int, most: int, round_size: int | None, 
         raise ValueError(
             f"one point's affinity map needs about {map_bytes / 2**30:.1f} GiB, more than the limit of {MEMORY_LIMIT / 2**30:.0f} GiB: lower the resolution"
         )
-    group = max(1, min(int(group_size), points))
+    group = max(1, min(int(group_size), points, max(MIN_GROUP, CACHED_MAP_BYTES // map_bytes)))
     if round_size is None:
         round_size = free_round(group, most)
     round_size = max(1, min(round_size, most))
