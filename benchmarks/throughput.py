@@ -7,8 +7,9 @@ On ``sphere_shadow`` (5122 triangles: an icosphere over a two-triangle ground), 
 the best of ``--repeat`` interleaved timings (the machine may be shared; compare ratios within
 one run, and read the load average printed with them):
 
-(a) raw embreex OCCLUDED queries on the environment gather's own traced rays: one thread and
-    the Scene's thread pool;
+(a) raw OCCLUDED queries on the environment gather's own traced rays: embreex (the torch
+    engine's) on one thread and on the Scene's thread pool, and the native engine's own calls of
+    Embree from compiled code (``native.embree``) on one thread and on two;
 (b) ``gather_irradiance`` with the environment sampler on the native engine (2 threads), and its
     traced-ray rate over (a, pool);
 (c) per candidate, on one thread: the numbers alone; the fused draw pass (numbers, base sample,
@@ -16,7 +17,8 @@ one run, and read the load average printed with them):
     (moments; the rule's maps and statistics), the trace, each in ns and as a fraction of a
     traced ray of (a, one thread). "accept + roulette" and "rule update" are the affinity
     sampler's passes minus the base sampler's per candidate;
-(d) thread scaling 1 -> 2 of the affinity gather, and the torch engine's time on the same work;
+(d) thread scaling 1 -> 2 of the environment and affinity gathers, and the torch engine's time
+    on the same work;
 (e) a new process: import, first gather (loads the compiled engine from Numba's cache, or
     compiles it on the first run on a machine), second gather.
 """
@@ -28,6 +30,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -52,6 +55,23 @@ def traced_rays(scene, pos, nrm, sampler, rays: int):
     o = offset_origins(pos, nrm).repeat_interleave(rays, 0)[keep].contiguous().numpy()
     d = rec.wi[keep].to(torch.float32).contiguous().numpy()
     return o, d
+
+
+def native_trace(scene, o: np.ndarray, d: np.ndarray, threads: int) -> None:
+    """OCCLUDED queries of the native loop (its Embree calls from compiled code), split over ``threads``."""
+    native = scene.native_embree()
+    bounds = np.linspace(0, len(o), threads + 1).astype(np.int64)
+
+    def work(k: int) -> None:
+        lo, hi = bounds[k], bounds[k + 1]
+        hit = np.empty(hi - lo, np.int32)
+        kernels.trace_rays(hi - lo, o[lo:hi], d[lo:hi], hit, False, native.scene, native.occluded1, native.intersect1, np.zeros(kernels.RAY_WORDS, np.uint32))
+
+    workers = [threading.Thread(target=work, args=(k,)) for k in range(threads)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
 
 
 def parts(scene, pos, nrm, sampler, rays: int, threads: int) -> dict:
@@ -122,10 +142,14 @@ def measure(points_per_side: int, rays: int, affinity_rays: int, repeat: int) ->
     P = len(pos)
     ta.gather_irradiance(scene, pos, nrm, affinity, 16)  # loads (or compiles) the native engine
     o, d = traced_rays(scene, pos, nrm, env, rays)
+    native_trace(scene, o[:16], d[:16], 1)  # builds the native scene
     runs = {
         "embree_one": lambda: scene._embree.run(o, d, query="OCCLUDED"),
         "embree_pool": lambda: scene._run(o, d, "OCCLUDED"),
+        "native_one": lambda: native_trace(scene, o, d, 1),
+        "native_two": lambda: native_trace(scene, o, d, 2),
         "env_gather": lambda: ta.gather_irradiance(scene, pos, nrm, env, rays),
+        "env_gather_1": lambda: ta.gather_irradiance(scene, pos, nrm, env, rays, threads=1),
         "affinity_1": lambda: ta.gather_irradiance(scene, pos, nrm, affinity, affinity_rays, threads=1),
         "affinity_2": lambda: ta.gather_irradiance(scene, pos, nrm, affinity, affinity_rays, threads=2),
         "affinity_torch": lambda: ta.gather_irradiance(scene, pos, nrm, affinity, affinity_rays, engine="torch"),
@@ -172,6 +196,8 @@ def measure(points_per_side: int, rays: int, affinity_rays: int, repeat: int) ->
         "traced_rays": n_rays,
         "embree_1_thread_rays_per_s": n_rays / best["embree_one"],
         "embree_pool_rays_per_s": n_rays / best["embree_pool"],
+        "native_1_thread_rays_per_s": n_rays / best["native_one"],
+        "native_2_threads_rays_per_s": n_rays / best["native_two"],
         "env_gather_seconds": best["env_gather"],
         "env_gather_rays_per_s": n_rays / best["env_gather"],
         "env_gather_over_pool": best["embree_pool"] / best["env_gather"],
@@ -179,6 +205,7 @@ def measure(points_per_side: int, rays: int, affinity_rays: int, repeat: int) ->
         "parts": table,
         "affinity_seconds": {"threads_1": best["affinity_1"], "threads_2": best["affinity_2"], "torch_engine": best["affinity_torch"]},
         "thread_scaling": best["affinity_1"] / best["affinity_2"],
+        "env_thread_scaling": best["env_gather_1"] / best["env_gather"],
         "native_over_torch": best["affinity_torch"] / best["affinity_2"],
         "numbers_ns": numbers_ns(P, affinity_rays, repeat),
         "start_up": start_up(points_per_side, affinity_rays),
@@ -194,6 +221,8 @@ def print_report(r: dict) -> None:
     for name, rate in (
         ("(a) embree OCCLUDED, 1 thread", r["embree_1_thread_rays_per_s"]),
         ("(a) embree OCCLUDED, Scene pool", r["embree_pool_rays_per_s"]),
+        ("(a) native Embree calls, 1 thread", r["native_1_thread_rays_per_s"]),
+        ("(a) native Embree calls, 2 threads", r["native_2_threads_rays_per_s"]),
         (f"(b) native environment gather ({r['env_gather_seconds']:.3f} s)", r["env_gather_rays_per_s"]),
     ):
         print(f"{name:44s} {rate / 1e6:9.2f} {rate / r['embree_pool_rays_per_s']:8.1%}")
@@ -206,7 +235,8 @@ def print_report(r: dict) -> None:
         print(f"{label:12s} {v['draw_ns']:7.1f} {v['update_ns']:7.1f} {ar} {ru} {v['candidate_ns']:10.1f} "
               f"{v['candidate_over_ray']:6.2f} {v['trace_ns_per_candidate']:7.1f}")
     a = r["affinity_seconds"]
-    print(f"\n(d) affinity gather: 1 thread {a['threads_1']:.3f} s, 2 threads {a['threads_2']:.3f} s (scaling {r['thread_scaling']:.2f}x); "
+    print(f"\n(d) affinity gather: 1 thread {a['threads_1']:.3f} s, 2 threads {a['threads_2']:.3f} s (scaling {r['thread_scaling']:.2f}x; "
+          f"environment gather {r['env_thread_scaling']:.2f}x); "
           f"torch engine {a['torch_engine']:.3f} s (native {r['native_over_torch']:.1f}x faster)")
     u = r["start_up"]
     print(f"(e) new process: import {u['import']:.2f} s, first gather {u['first_gather']:.3f} s, second {u['second_gather']:.3f} s, "
