@@ -1,7 +1,9 @@
 """Occluders: triangle meshes loaded with trimesh and queried with Embree (embreex).
 
 All geometry is merged into one Embree scene, built once before the first query. Batches of rays
-are split over a thread pool (embreex releases the GIL during the queries).
+are split over a thread pool (1.2-1.6x on two cores: embreex's loop holds the GIL for part of
+every query). The native engine queries a second Embree scene of the same triangles from compiled
+code (:meth:`Scene.native_embree`).
 """
 
 from __future__ import annotations
