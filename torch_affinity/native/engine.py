@@ -52,6 +52,9 @@ BUFFER_RAYS = 1 << 20
 MAP_BYTES_PER_THREAD = 1 << 28
 """Most bytes of affinity maps one thread holds (its group's maps); groups shrink for big maps."""
 
+TASKS_PER_THREAD = 8
+"""Tasks (runs of whole groups) per worker thread: enough to even out groups of unequal cost."""
+
 CALL_CANDIDATES = 1 << 18
 """Candidates of one call of the compiled loop (about 20-50 ms): between calls a worker stops
 when another failed or the caller pressed Ctrl-C, and reports progress."""
@@ -224,6 +227,9 @@ class _Workspace:
         self.rayhit = np.zeros(K.RAY_WORDS, np.uint32)
         self.timespec = np.zeros(2, np.int64)
         self.seconds = np.zeros(3, np.float64)
+        self.active = np.zeros(group, np.bool_)
+        self.pilot_stats = np.zeros((group, K.STATS), np.float64)
+        self.pilot_active = np.zeros(group, np.bool_)
         self.counted = np.zeros(group, np.int64)
         self.first_ray = np.zeros(group, np.int64)
         self.traced_here = np.zeros(group, np.int64)
@@ -412,88 +418,68 @@ def run(
     lock = threading.Lock()
     buffer_round = max(settled_round, pilot_k)
 
-    def rounds(ws, n_rounds, points, active, k, budget, goal, limit, done, totals, keys, stats, current, shared, shared_maps, pilot):
-        """Run at most ``n_rounds`` rounds of ``k`` candidates for the group's active slots in one
-        call of the compiled loop. Returns the slots still active."""
-        still = K.run_rounds(
-            n_rounds, k, settled_round, points, active, budget, goal, limit, done, normals_np, origins_np, ids_np,
-            seq_kind, keys, halton_table, base.kind, base.fraction,
-            marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
-            *prod,
-            rule.kind, current, ws.cells, stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
-            *shared,
-            ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
-            not emissive,
-            totals.count, totals.shift, totals.sum1, totals.sum2, totals.traced, ws.traced_here, ws.check, pilot,
-            emissive, face_radiance, scene_ptr, occluded1, intersect1, ws.hit, ws.rayhit, timed, clock, ws.timespec, ws.seconds,
-        )
-        if still == -1:
-            raise RuntimeError("internal error: an acceptance probability is not in (0, 1]; please report it")
-        if still == -2:
-            raise ValueError("ratings must be finite and non-negative")
-        return still
-
     ws_shape = (group, pixels, group * buffer_round, share)
+    all_points = np.arange(P, dtype=np.int64)
+    if pilot_k:
+        pilot_args = (pilot_k, pilot_keys, pilot_goal, pilot_done, scratch.count, scratch.shift, scratch.sum1, scratch.sum2, scratch.traced)
+    else:  # never read
+        pilot_args = (0, keys, goal_np, done, sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced)
 
-    def run_group(g0: int) -> int:
+    def run_points(begin: int, end: int) -> None:
+        """Run the groups of points ``begin`` to ``end`` (whole groups) on this thread, in calls
+        of the compiled loop of about :data:`CALL_CANDIDATES` candidates each."""
         ws = _take_workspace(ws_shape)
         try:
-            return group_rounds(g0, ws)
+            ws.seconds[:] = 0.0
+            # Without shared learning the kernels get Nones (compiled without its branches).
+            shared = (share, share_np, ws.gcells, ws.gtot, ws.gcurrent) if share else (0, None, None, None, None)
+            position, fresh, reported = begin, True, 0
+            while position < end:
+                if stop.is_set():  # another worker failed, or the caller was interrupted
+                    return
+                code = K.run_groups(
+                    position, end, group, fresh, CALL_CANDIDATES, round_size, settled_round, all_points, ws.active, budget, goal_np, limit_np, done,
+                    normals_np, origins_np, ids_np, seq_kind, keys, halton_table, base.kind, base.fraction,
+                    marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
+                    *prod,
+                    rule.kind, ws.current, ws.cells, ws.stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
+                    *shared,
+                    ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
+                    not emissive,
+                    sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, ws.traced_here, ws.check,
+                    *pilot_args, ws.pilot_stats, ws.pilot_active,
+                    emissive, face_radiance, scene_ptr, occluded1, intersect1, ws.hit, ws.rayhit, timed, clock, ws.timespec, ws.seconds,
+                )
+                if code == -1:
+                    raise RuntimeError("internal error: an acceptance probability is not in (0, 1]; please report it")
+                if code == -2:
+                    raise ValueError("ratings must be finite and non-negative")
+                position, fresh = code >> 1, not (code & 1)
+                if progress is not None:
+                    total = int(sums.traced[begin:end].sum() if traced_budget else sums.count[begin:end].sum())
+                    progress(total - reported)
+                    reported = total
+            if timings is not None:
+                with lock:
+                    for key, seconds in zip(("draw", "trace", "update"), ws.seconds):
+                        timings[key] = timings.get(key, 0.0) + float(seconds)
         finally:
             _give_back(ws_shape, ws)
 
-    def group_rounds(g0: int, ws: _Workspace) -> int:
-        points = np.arange(g0, min(P, g0 + group), dtype=np.int64)
-        G = len(points)
-        current = ws.current[:G]
-        current += 1.0  # empty maps: one epoch bump per slot
-        stats = ws.stats[:G]
-        stats[:] = 0.0
-        ws.gcurrent += 1.0  # empty group maps
-        ws.gtot[:] = 0.0
-        # Without shared learning the kernels get Nones (compiled without its branches).
-        shared = (share, share_np, ws.gcells, ws.gtot, ws.gcurrent) if share else (0, None, None, None, None)
-        shared_maps = (share, ws.gcells, ws.gtot, ws.gcurrent) if share else (0, None, None, None)
-        if pilot_k:  # settled slots (a = 1) drawing from the pilot's stream into scratch sums
-            pilot_stats = np.zeros_like(stats)
-            pilot_stats[:, K.SETTLED] = 1.0
-            rounds(
-                ws, 1, points, np.ones(G, np.bool_), pilot_k, K.CANDIDATES, pilot_goal, pilot_goal, pilot_done, scratch, pilot_keys, pilot_stats, current,
-                shared, shared_maps, True,
-            )
-        ws.seconds[:] = 0.0
-        active = np.ones(G, np.bool_)
-        per_call = max(1, CALL_CANDIDATES // (G * round_size))
-        reported = 0
-        while True:
-            if stop.is_set():  # another group failed, or the caller was interrupted
-                return 0
-            still = rounds(ws, per_call, points, active, round_size, budget, goal_np, limit_np, done, sums, keys, stats, current, shared, shared_maps, False)
-            if progress is not None:
-                total = int(sums.traced[points].sum() if traced_budget else sums.count[points].sum())
-                progress(total - reported)
-                reported = total
-            if not still:
-                break
-        if timings is not None:
-            with lock:
-                for key, seconds in zip(("draw", "trace", "update"), ws.seconds):
-                    timings[key] = timings.get(key, 0.0) + float(seconds)
-        return G
-
-    starts = range(0, P, group)
     threads = max(1, int(threads or os.cpu_count() or 1))
+    groups = -(-P // group)
+    per_task = group * -(-groups // (TASKS_PER_THREAD * threads))  # whole groups
+    tasks = [(b, min(P, b + per_task)) for b in range(0, P, per_task)]
     stop = threading.Event()
-    if threads == 1 or len(starts) == 1:
-        for g0 in starts:
-            run_group(g0)
+    if threads == 1 or len(tasks) == 1:
+        run_points(0, P)
         return _with_pilot_rays(sums, scratch.traced if pilot_k else None)
-    with ThreadPoolExecutor(min(threads, len(starts))) as pool:
-        futures = [pool.submit(run_group, g0) for g0 in starts]
+    with ThreadPoolExecutor(min(threads, len(tasks))) as pool:
+        futures = [pool.submit(run_points, b, e) for b, e in tasks]
         try:
             for future in futures:
                 future.result()
-        except BaseException:  # an error or Ctrl-C: the workers stop at their next round
+        except BaseException:  # an error or Ctrl-C: the workers stop at their next call
             stop.set()
             for future in futures:
                 future.cancel()

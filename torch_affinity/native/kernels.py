@@ -958,3 +958,95 @@ def run_rounds(
         if still == 0:
             break
     return still
+
+
+@_jit
+def run_groups(
+    begin, end, group, fresh, most, K, settled_K, all_points, active, budget, goal, limit, done, normals, origins, ids,
+    seq_kind, keys, halton_table, samp_kind, fraction,
+    marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
+    point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
+    rule_kind, current, cells, stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
+    share, share_w, gcells, gtot, gcurrent,
+    ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark,
+    count, shift, sum1, sum2, n_traced, traced_buffer, check,
+    pilot_K, pilot_keys, pilot_goal, pilot_done, p_count, p_shift, p_sum1, p_sum2, p_traced, pilot_stats, pilot_active,
+    emissive, face_radiance, scene, occluded1, intersect1, hit, rayhit, timed, clock, timespec, seconds,
+):
+    """The groups of ``group`` consecutive points from point ``begin`` to ``end``, one after the
+    other, each through all of its rounds (:func:`run_rounds`), returning after about ``most``
+    candidates (a later call goes on: the state is in the arrays).
+
+    Args:
+        begin, end: the points of this call (``all_points[begin:end]``); group: points a group;
+        fresh: whether the group at ``begin`` starts here (False: it is part-way, from an
+            earlier call); most: candidates after which the call returns; K, settled_K: as in
+            :func:`run_rounds`; active, current, stats, counted, first_ray, traced_buffer,
+            check: (group,) per-slot arrays of the workspace (the slots of every group).
+        pilot_K .. pilot_active: a pilot (``share="pilot"``; ``pilot_K`` 0: none): candidates per
+            point, their keys, goal and counters (P,), their scratch sums, per-slot stats (all
+            settled: a = 1) and active flags; the pilot runs one round before a group's first.
+        The rest: as in :func:`run_rounds`.
+
+    Returns:
+        ``2 next + part_way``: the group to go on with (at point ``next``; ``end`` when all are
+        done) and whether it is part-way; -1 or -2 as :func:`run_rounds`.
+    """
+    g0 = begin
+    work = 0
+    while g0 < end:
+        g1 = min(g0 + group, end)
+        points = all_points[g0:g1]
+        G = g1 - g0
+        if fresh:  # empty maps (an epoch bump per slot) and statistics
+            for g in range(G):
+                current[g] += 1.0
+                active[g] = True
+                for c in range(STATS):
+                    stats[g, c] = 0.0
+            if gcells is not None:
+                for s in range(gcurrent.shape[0]):
+                    gcurrent[s] += 1.0
+                    gtot[s, 0] = 0.0
+                    gtot[s, 1] = 0.0
+            if pilot_K > 0:  # settled slots (a = 1) drawing from the pilot's stream into scratch sums
+                for g in range(G):
+                    pilot_active[g] = True
+                    for c in range(STATS):
+                        pilot_stats[g, c] = 0.0
+                    pilot_stats[g, SETTLED] = 1.0
+                r = run_rounds(
+                    1, pilot_K, settled_K, points, pilot_active, CANDIDATES, pilot_goal, pilot_goal, pilot_done, normals, origins, ids,
+                    seq_kind, pilot_keys, halton_table, samp_kind, fraction,
+                    marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
+                    point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
+                    rule_kind, current, cells, pilot_stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
+                    share, share_w, gcells, gtot, gcurrent,
+                    ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark,
+                    p_count, p_shift, p_sum1, p_sum2, p_traced, traced_buffer, check, True,
+                    emissive, face_radiance, scene, occluded1, intersect1, hit, rayhit, False, clock, timespec, seconds,
+                )
+                if r < 0:
+                    return r
+            fresh = False
+        still = run_rounds(
+            1, K, settled_K, points, active, budget, goal, limit, done, normals, origins, ids,
+            seq_kind, keys, halton_table, samp_kind, fraction,
+            marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
+            point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
+            rule_kind, current, cells, stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
+            share, share_w, gcells, gtot, gcurrent,
+            ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark,
+            count, shift, sum1, sum2, n_traced, traced_buffer, check, False,
+            emissive, face_radiance, scene, occluded1, intersect1, hit, rayhit, timed, clock, timespec, seconds,
+        )
+        if still < 0:
+            return still
+        for g in range(G):
+            work += counted[g]
+        if still == 0:
+            g0 = g1
+            fresh = True
+        if work >= most:
+            break
+    return 2 * g0 + (0 if fresh else 1)
