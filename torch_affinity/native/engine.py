@@ -1,7 +1,8 @@
 """The native engine: fixed groups of points, each run through all of its rounds by one thread.
 
-A group runs in one call of the compiled loop (:func:`~torch_affinity.native.kernels.run_rounds`),
-without the GIL. Per round: one fused pass draws every active point's candidates and appends the
+A worker thread takes runs of whole groups; the compiled loop
+(:func:`~torch_affinity.native.kernels.run_groups`) goes through them group after group and round
+after round without the GIL, returning to Python about every :data:`CALL_CANDIDATES` candidates. Per round: one fused pass draws every active point's candidates and appends the
 kept rays (:func:`~torch_affinity.native.kernels.draw_round`), Embree traces them from the same
 compiled code (:mod:`~torch_affinity.native.embree`), one fused pass folds the answers into the
 moments and the acceptance rule's state (:func:`~torch_affinity.native.kernels.update_round`). A point's numbers, acceptance and sums
