@@ -2,13 +2,14 @@
 
 A worker thread takes runs of whole groups; the compiled loop
 (:func:`~torch_affinity.native.kernels.run_groups`) goes through them group after group and round
-after round without the GIL, returning to Python about every :data:`CALL_CANDIDATES` candidates. Per round: one fused pass draws every active point's candidates and appends the
-kept rays (:func:`~torch_affinity.native.kernels.draw_round`), Embree traces them from the same
-compiled code (:mod:`~torch_affinity.native.embree`), one fused pass folds the answers into the
-moments and the acceptance rule's state (:func:`~torch_affinity.native.kernels.update_round`). A point's numbers, acceptance and sums
-depend on nothing but its own rays, so results are identical for any group size and thread
-count; the arithmetic repeats the torch reference's (``engine="torch"``), so both engines make
-the same decisions (see ``docs/design.md``, "Engines").
+after round without the GIL, returning to Python about every :data:`CALL_CANDIDATES` candidates.
+Per round: one fused pass draws every active point's candidates and appends the kept rays
+(:func:`~torch_affinity.native.kernels.draw_round`), Embree traces them from the same compiled
+code (:mod:`~torch_affinity.native.embree`), one fused pass folds the answers into the moments
+and the acceptance rule's state (:func:`~torch_affinity.native.kernels.update_round`). A point's
+numbers, acceptance and sums depend on nothing but its own rays, so results are identical for
+any group size and thread count; the arithmetic repeats the torch reference's
+(``engine="torch"``), so both engines make the same decisions (see ``docs/design.md``, "Engines").
 """
 
 from __future__ import annotations
