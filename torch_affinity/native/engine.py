@@ -55,7 +55,10 @@ MAP_BYTES_PER_THREAD = 1 << 28
 """Most bytes of affinity maps one thread holds (its group's maps); groups shrink for big maps."""
 
 TASKS_PER_THREAD = 8
-"""Tasks (runs of whole groups) per worker thread: enough to even out groups of unequal cost."""
+"""Fewest tasks (runs of whole groups) per worker thread: enough to even out groups of unequal cost."""
+
+TASK_CANDIDATES = 1 << 20
+"""Most candidates of a task (about 0.1 s): the last tasks of a big gather keep every thread busy."""
 
 CALL_CANDIDATES = 1 << 18
 """Candidates of one call of the compiled loop (about 20-50 ms): between calls a worker stops
@@ -470,7 +473,7 @@ def run(
 
     threads = max(1, int(threads or os.cpu_count() or 1))
     groups = -(-P // group)
-    per_task = group * -(-groups // (TASKS_PER_THREAD * threads))  # whole groups
+    per_task = group * max(1, min(-(-groups // (TASKS_PER_THREAD * threads)), TASK_CANDIDATES // (group * most)))  # whole groups
     tasks = [(b, min(P, b + per_task)) for b in range(0, P, per_task)]
     stop = threading.Event()
     if threads == 1 or len(tasks) == 1:
