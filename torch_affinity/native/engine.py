@@ -246,7 +246,7 @@ class _Workspace:
 
 
 KEPT_WORKSPACE_SHAPES = 2
-"""Workspace shapes kept between gathers (about 10 MB a thread for the default map)."""
+"""Workspace shapes kept between gathers (about 2 MB a thread for the default map: 16 points)."""
 
 KEPT_WORKSPACE_BYTES = 1 << 26
 """Largest maps a kept workspace may hold (bigger ones are freed after their gather)."""
