@@ -544,26 +544,20 @@ def draw_round(
             else:
                 u0 = hash_unit(h0, c)
                 u1 = hash_unit(h1, c)
-            # Base sample; (er, ec) is the environment pixel of the direction.
-            if samp_kind == ENV:
-                if ps is not None:
-                    x, y, z, er, ec, pdf = sample_product(
-                        u0, u1, b, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_ratio,
-                        cos_edges, H, W, R, identity, col_cos, col_sin, step,
-                    )
-                else:
-                    x, y, z, er, ec = sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, identity, col_cos, col_sin, step)
-                    pdf = pixel_pdf[er * W + ec]
-                cos = x * nx + y * ny + z * nz
-                bw = cos / pdf if (cos > 0 and pdf > 0) else 0.0
-            elif samp_kind == COSINE:
+            # Base sample; (er, ec) is the environment pixel of the direction. The map technique
+            # (environment or product sampler) is written once for ENV and for MIXTURE's map half.
+            if samp_kind == COSINE:
                 x, y, z, lz = sample_cosine(u0, u1, nx, ny, nz)
                 bw = math.pi if lz > 0 else 0.0
                 er, ec = -1, -1
             else:
-                if u0 < fraction:
-                    v0 = u0 / (fraction if fraction > 1e-300 else 1e-300)
-                    v0 = clamp(v0, 0.0, MIX_TOP)
+                mapped = samp_kind == ENV or u0 < fraction
+                lz = 0.0
+                if mapped:
+                    v0 = u0
+                    if samp_kind == MIXTURE:
+                        v0 = u0 / (fraction if fraction > 1e-300 else 1e-300)
+                        v0 = clamp(v0, 0.0, MIX_TOP)
                     if ps is not None:
                         x, y, z, er, ec, pa = sample_product(
                             v0, u1, b, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_ratio,
@@ -572,9 +566,7 @@ def draw_round(
                     else:
                         x, y, z, er, ec = sample_env(v0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, identity, col_cos, col_sin, step)
                         pa = pixel_pdf[er * W + ec]
-                    cs = x * nx + y * ny + z * nz
-                    pb = (cs if cs > 0.0 else 0.0) * INV_PI
-                else:
+                else:  # MIXTURE's cosine half
                     rest = 1.0 - fraction
                     v0 = (u0 - fraction) / (rest if rest > 1e-300 else 1e-300)
                     v0 = clamp(v0, 0.0, MIX_TOP)
@@ -584,9 +576,17 @@ def draw_round(
                         pa = product_pdf(b, er * W + ec, ps, cr_cdf, cc_cdf, bin_total, pixel_cell, pixel_ratio)
                     else:
                         pa = pixel_pdf[er * W + ec]
-                    pb = (lz if lz > 0.0 else 0.0) * INV_PI
-                pdf = fraction * pa + (1.0 - fraction) * pb
-                bw = cosine_weight(x, y, z, nx, ny, nz, pdf)
+                if samp_kind == ENV:
+                    cos = x * nx + y * ny + z * nz
+                    bw = cos / pa if (cos > 0 and pa > 0) else 0.0
+                else:
+                    if mapped:
+                        cs = x * nx + y * ny + z * nz
+                        pb = (cs if cs > 0.0 else 0.0) * INV_PI
+                    else:
+                        pb = (lz if lz > 0.0 else 0.0) * INV_PI
+                    pdf = fraction * pa + (1.0 - fraction) * pb
+                    bw = cosine_weight(x, y, z, nx, ny, nz, pdf)
             if bw <= 0:
                 continue  # outside the BSDF support (or nothing to sample): counted, not traced
             if er < 0:
@@ -884,83 +884,6 @@ def now(clock, timespec):
 
 
 @_jit
-def run_rounds(
-    rounds, K, settled_K, points, active, budget, goal, limit, done, normals, origins, ids,
-    seq_kind, keys, halton_table, samp_kind, fraction,
-    marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
-    point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
-    rule_kind, current, cells, stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
-    share, share_w, gcells, gtot, gcurrent,
-    ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark,
-    count, shift, sum1, sum2, n_traced, traced_buffer, check, pilot,
-    emissive, face_radiance, scene, occluded1, intersect1, hit, rayhit, timed, clock, timespec, seconds,
-):
-    """Up to ``rounds`` rounds of a group, until no slot is active: draw (:func:`draw_round`),
-    trace (:func:`trace_rays`), fold in (:func:`update_round`), with no return to Python between
-    rounds. A later call goes on where this one stopped (the state is in the arrays).
-
-    Args:
-        rounds: most rounds to run; K: candidates per slot a round; settled_K: candidates per
-            slot a round once every active slot of the efficient rule has settled (checked
-            before every round but a pilot's; the rule is then :data:`NO_RULE`: a = 1, the same
-            rays and estimates, the base's passes).
-        points .. skip_dark: as in :func:`draw_round`; count .. n_traced, traced_buffer, check,
-            pilot: as in :func:`update_round` (``done`` is both passes').
-        emissive, face_radiance, scene, occluded1, intersect1, rayhit: the trace, as in
-            :func:`trace_rays` and :func:`update_round`; hit: (rays,) int32 scratch.
-        timed: add the seconds of the three passes to ``seconds`` ((3,) float64), read with
-            ``clock`` (``clock_gettime``) into ``timespec`` ((2,) int64 scratch).
-
-    Returns:
-        The slots still active (0: the group is done), -1 when an acceptance probability is
-        not in (0, 1], -2 when a rating is negative or not finite.
-    """
-    still = 1
-    kind = rule_kind
-    for _ in range(rounds):
-        if kind == EFFICIENT and rule_f[4] >= 0 and not pilot:
-            settled = True
-            for g in range(points.shape[0]):
-                if active[g] and stats[g, SETTLED] == 0:
-                    settled = False
-                    break
-            if settled:  # a = 1 from now on: the base's rounds and passes (the same rays and estimates)
-                kind, K = NO_RULE, settled_K
-        t0 = now(clock, timespec) if timed else 0.0
-        n = draw_round(
-            points, active, K, budget, goal, limit, done, n_traced, normals, origins, ids,
-            seq_kind, keys, halton_table, samp_kind, fraction,
-            marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
-            point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
-            kind, current, cells, stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
-            share, share_w, gcells, gtot, gcurrent,
-            ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark,
-        )
-        if n < 0:
-            return -1
-        t1 = now(clock, timespec) if timed else 0.0
-        trace_rays(n, ray_o, ray_d, hit, emissive, scene, occluded1, intersect1, rayhit)
-        t2 = now(clock, timespec) if timed else 0.0
-        still = update_round(
-            points, active, budget, goal, limit, n, hit, emissive, face_radiance,
-            ray_slot, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
-            count, shift, sum1, sum2, n_traced, done,
-            kind, current, cells, stats, rule_f, heights, offsets, row_terms, col_cells, nested, R, traced_buffer, check,
-            share, gcells, gtot, gcurrent, pilot,
-        )
-        if still < 0:
-            return -2
-        if timed:
-            t3 = now(clock, timespec)
-            seconds[0] += t1 - t0
-            seconds[1] += t2 - t1
-            seconds[2] += t3 - t2
-        if still == 0:
-            break
-    return still
-
-
-@_jit
 def run_groups(
     begin, end, group, fresh, most, K, settled_K, all_points, active, budget, goal, limit, done, normals, origins, ids,
     seq_kind, keys, halton_table, samp_kind, fraction,
@@ -974,24 +897,36 @@ def run_groups(
     emissive, face_radiance, scene, occluded1, intersect1, hit, rayhit, timed, clock, timespec, seconds,
 ):
     """The groups of ``group`` consecutive points from point ``begin`` to ``end``, one after the
-    other, each through all of its rounds (:func:`run_rounds`), returning after about ``most``
-    candidates (a later call goes on: the state is in the arrays).
+    other, each through all of its rounds with no return to Python: draw (:func:`draw_round`),
+    trace (:func:`trace_rays`), fold in (:func:`update_round`). Returns after about ``most``
+    candidates; a later call goes on where this one stopped (the state is in the arrays).
 
     Args:
         begin, end: the points of this call (``all_points[begin:end]``); group: points a group;
         fresh: whether the group at ``begin`` starts here (False: it is part-way, from an
-            earlier call); most: candidates after which the call returns; K, settled_K: as in
-            :func:`run_rounds`; active, current, stats, counted, first_ray, traced_buffer,
-            check: (group,) per-slot arrays of the workspace (the slots of every group).
+            earlier call); most: candidates after which the call returns.
+        K: candidates per slot a round; settled_K: candidates per slot a round once every
+            active slot of the efficient rule has settled (checked before every round; the rule
+            is then :data:`NO_RULE`: a = 1, the same rays and estimates, the base's passes).
+        active, current, stats, counted, first_ray, traced_buffer, check: (group,) per-slot
+            arrays of the workspace; the rest up to ``check``: as in :func:`draw_round` and
+            :func:`update_round`.
         pilot_K .. pilot_active: a pilot (``share="pilot"``; ``pilot_K`` 0: none): candidates per
             point, their keys, goal and counters (P,), their scratch sums, per-slot stats (all
-            settled: a = 1) and active flags; the pilot runs one round before a group's first.
-        The rest: as in :func:`run_rounds`.
+            settled: a = 1) and active flags; the pilot is one round before a group's first,
+            whose rays only fill the group's shared map.
+        emissive, face_radiance, scene, occluded1, intersect1, rayhit: the trace, as in
+            :func:`trace_rays` and :func:`update_round`; hit: (rays,) int32 scratch.
+        timed: add the seconds of the three passes to ``seconds`` ((3,) float64), read with
+            ``clock`` (``clock_gettime``) into ``timespec`` ((2,) int64 scratch).
 
     Returns:
         ``2 next + part_way``: the group to go on with (at point ``next``; ``end`` when all are
-        done) and whether it is part-way; -1 or -2 as :func:`run_rounds`.
+        done) and whether it is part-way; -1 when an acceptance probability is not in (0, 1],
+        -2 when a rating is negative or not finite.
     """
+    pilot_budget = budget - budget + CANDIDATES  # a variable: the kernels are compiled once for both kinds of round
+    pilot_next = False
     g0 = begin
     work = 0
     while g0 < end:
@@ -1015,33 +950,61 @@ def run_groups(
                     for c in range(STATS):
                         pilot_stats[g, c] = 0.0
                     pilot_stats[g, SETTLED] = 1.0
-                r = run_rounds(
-                    1, pilot_K, settled_K, points, pilot_active, CANDIDATES, pilot_goal, pilot_goal, pilot_done, normals, origins, ids,
-                    seq_kind, pilot_keys, halton_table, samp_kind, fraction,
-                    marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
-                    point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
-                    rule_kind, current, cells, pilot_stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
-                    share, share_w, gcells, gtot, gcurrent,
-                    ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark,
-                    p_count, p_shift, p_sum1, p_sum2, p_traced, traced_buffer, check, True,
-                    emissive, face_radiance, scene, occluded1, intersect1, hit, rayhit, False, clock, timespec, seconds,
-                )
-                if r < 0:
-                    return r
+                pilot_next = True
             fresh = False
-        still = run_rounds(
-            1, K, settled_K, points, active, budget, goal, limit, done, normals, origins, ids,
-            seq_kind, keys, halton_table, samp_kind, fraction,
+        pilot = pilot_next
+        pilot_next = False
+        # The round's arrays: the pilot's or the gather's (the same types).
+        k = pilot_K if pilot else K
+        act = pilot_active if pilot else active
+        st = pilot_stats if pilot else stats
+        bud = pilot_budget if pilot else budget
+        gl = pilot_goal if pilot else goal
+        lim = pilot_goal if pilot else limit
+        dn = pilot_done if pilot else done
+        ky = pilot_keys if pilot else keys
+        c_, sh_, s1_, s2_, nt_ = (p_count, p_shift, p_sum1, p_sum2, p_traced) if pilot else (count, shift, sum1, sum2, n_traced)
+        kind = rule_kind
+        if kind == EFFICIENT and rule_f[4] >= 0 and not pilot:
+            settled = True
+            for g in range(G):
+                if act[g] and st[g, SETTLED] == 0:
+                    settled = False
+                    break
+            if settled:  # a = 1 from now on: the base's rounds and passes (the same rays and estimates)
+                kind, k = NO_RULE, settled_K
+        clocked = timed and not pilot
+        t0 = now(clock, timespec) if clocked else 0.0
+        n = draw_round(
+            points, act, k, bud, gl, lim, dn, nt_, normals, origins, ids,
+            seq_kind, ky, halton_table, samp_kind, fraction,
             marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
             point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
-            rule_kind, current, cells, stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
+            kind, current, cells, st, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
             share, share_w, gcells, gtot, gcurrent,
             ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark,
-            count, shift, sum1, sum2, n_traced, traced_buffer, check, False,
-            emissive, face_radiance, scene, occluded1, intersect1, hit, rayhit, timed, clock, timespec, seconds,
+        )
+        if n < 0:
+            return -1
+        t1 = now(clock, timespec) if clocked else 0.0
+        trace_rays(n, ray_o, ray_d, hit, emissive, scene, occluded1, intersect1, rayhit)
+        t2 = now(clock, timespec) if clocked else 0.0
+        still = update_round(
+            points, act, bud, gl, lim, n, hit, emissive, face_radiance,
+            ray_slot, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
+            c_, sh_, s1_, s2_, nt_, dn,
+            kind, current, cells, st, rule_f, heights, offsets, row_terms, col_cells, nested, R, traced_buffer, check,
+            share, gcells, gtot, gcurrent, pilot,
         )
         if still < 0:
-            return still
+            return -2
+        if clocked:
+            t3 = now(clock, timespec)
+            seconds[0] += t1 - t0
+            seconds[1] += t2 - t1
+            seconds[2] += t3 - t2
+        if pilot:
+            continue
         for g in range(G):
             work += counted[g]
         if still == 0:
