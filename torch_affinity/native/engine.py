@@ -205,7 +205,7 @@ def _announce_compilation() -> None:
         impl = getattr(cache, "_cache_file", None)
         index = getattr(impl, "_index_path", None)
         if index is None or not os.path.exists(index):
-            print("torch_affinity: compiling the native engine (first run on this machine, a few seconds; cached for later runs)", file=sys.stderr)
+            print("torch_affinity: compiling the native engine (first run on this machine, 10-30 s; cached for later runs)", file=sys.stderr)
             return
 
 
