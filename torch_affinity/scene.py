@@ -12,10 +12,14 @@ import math
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 import trimesh
+
+if TYPE_CHECKING:
+    from .native.embree import EmbreeScene
 
 DEFAULT_RAY_EPSILON = 1e-5
 """Absolute floor of the ray-origin offset along the normal (scene units)."""
@@ -176,9 +180,10 @@ class Scene:
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from None
 
-    def native_embree(self):
+    def native_embree(self) -> EmbreeScene:
         """The same triangles as an Embree scene the native engine queries from compiled code
-        (:class:`~torch_affinity.native.embree.EmbreeScene`), built on first use and kept.
+        (:class:`~torch_affinity.native.embree.EmbreeScene`), built on first use and kept (a
+        second copy of the triangles and their BVH, beside embreex's).
 
         Raises:
             RuntimeError: Embree's library cannot be loaded.

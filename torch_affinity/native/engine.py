@@ -41,9 +41,11 @@ DEFAULT_GROUP = 128
 """Most points per group (fewer when their maps would not stay in cache: :data:`CACHED_MAP_BYTES`)."""
 
 CACHED_MAP_BYTES = 1 << 20
-"""Maps of one group that stay in a core's L2 cache between rounds (16 points of the default
-map, of 64 kB each): a candidate's map lookup and update then cost about 20 ns less than with
-the maps of 128 points, more than a group's call costs (about 30 us)."""
+"""Most bytes of one group's maps, so that the cells its rounds touch stay in a core's caches
+(16 points of the default map, of 64 kB each; 512 kB of L2 a core here): measured over groups
+of 4 to 128 points, 16 was the fastest, a candidate's lookup and update costing about 20 ns
+less than with the maps of 128 points (groups run back to back in the compiled loop: a group
+costs no Python call)."""
 
 MIN_GROUP = 8
 """Fewest points per group that :data:`CACHED_MAP_BYTES` leaves (bigger maps miss the cache anyway)."""
