@@ -90,7 +90,14 @@ def interrupted_cli(argv: list[str]) -> str:
     import sys
 
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen([sys.executable, "-m", "torch_affinity", *argv], cwd=REPO, env=env, stderr=subprocess.PIPE, text=True)
+    # The child starts with Ctrl-C's default action even when this runner ignores SIGINT (a
+    # background job of a shell does): Python then installs its KeyboardInterrupt handler.
+    def default_sigint() -> None:
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "torch_affinity", *argv], cwd=REPO, env=env, stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint
+    )
     try:
         first = proc.stderr.read(1)
         assert first
