@@ -61,13 +61,7 @@ def native_trace(scene, o: np.ndarray, d: np.ndarray, threads: int) -> None:
     """OCCLUDED queries of the native loop (its Embree calls from compiled code), split over ``threads``."""
     native = scene.native_embree()
     bounds = np.linspace(0, len(o), threads + 1).astype(np.int64)
-
-    def work(k: int) -> None:
-        lo, hi = bounds[k], bounds[k + 1]
-        hit = np.empty(hi - lo, np.int32)
-        kernels.trace_rays(hi - lo, o[lo:hi], d[lo:hi], hit, False, native.scene, native.occluded1, native.intersect1, np.zeros(kernels.RAY_WORDS, np.uint32))
-
-    workers = [threading.Thread(target=work, args=(k,)) for k in range(threads)]
+    workers = [threading.Thread(target=native.query, args=(o[lo:hi], d[lo:hi])) for lo, hi in zip(bounds[:-1], bounds[1:])]
     for w in workers:
         w.start()
     for w in workers:

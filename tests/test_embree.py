@@ -31,10 +31,7 @@ def random_rays(n: int, seed: int, centre: tuple[float, float, float], spread: f
 
 def native_trace(scene: ta.Scene, o: np.ndarray, d: np.ndarray, emissive: bool) -> np.ndarray:
     """The native loop's answers (int32): OCCLUDED 0 hit / -1 free, INTERSECT the triangle or -1."""
-    native = scene.native_embree()
-    hit = np.full(len(o), 7, np.int32)
-    K.trace_rays(len(o), o, d, hit, emissive, native.scene, native.occluded1, native.intersect1, np.zeros(K.RAY_WORDS, np.uint32))
-    return hit
+    return scene.native_embree().query(o, d, closest=emissive)
 
 
 SCENES = {

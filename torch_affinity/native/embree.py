@@ -158,6 +158,18 @@ class EmbreeScene:
         self.occluded1 = _function(lib, "rtcOccluded1")
         self.intersect1 = _function(lib, "rtcIntersect1")
 
+    def query(self, origins: np.ndarray, directions: np.ndarray, closest: bool = False) -> np.ndarray:
+        """The native loop's answers for rays (N, 3) float32 (its compiled ``trace_rays``, on
+        this thread, without the GIL): (N,) int32, OCCLUDED 0 hit and -1 free, or with ``closest``
+        the triangle hit first or -1 (embreex's conventions)."""
+        from . import kernels
+
+        hit = np.empty(len(origins), np.int32)
+        kernels.trace_rays(
+            len(origins), origins, directions, hit, closest, self.scene, self.occluded1, self.intersect1, np.zeros(kernels.RAY_WORDS, np.uint32)
+        )
+        return hit
+
     def __del__(self) -> None:
         lib = getattr(self, "_lib", None)
         if lib is None:
