@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import glob
 import os
 import threading
@@ -108,8 +109,9 @@ NO_RAYS = RAY_FUNCTION(_no_rays)
 """A ray function of the right type for a gather without occluders (never called)."""
 
 
+@functools.cache
 def clock() -> object:
-    """``clock_gettime`` from the C library, for the native loop's per-pass timings."""
+    """``clock_gettime`` from the C library, for the native loop's per-pass timings (looked up once)."""
     return _function(ctypes.CDLL(None), "clock_gettime", CLOCK_FUNCTION)
 
 

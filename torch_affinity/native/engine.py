@@ -334,8 +334,9 @@ def run(
         seed, sequence: as in :func:`~torch_affinity.gather_irradiance`.
         threads: worker threads (default: the CPU count); results do not depend on it.
         group_size: points per group; results do not depend on it.
-        progress: optional callable receiving, after every round of a group, the candidates it
-            counted (the rays it traced with ``traced_budget``).
+        progress: optional callable receiving, after every call of the compiled loop (about
+            :data:`CALL_CANDIDATES` candidates), the candidates it counted (the rays it traced
+            with ``traced_budget``).
         timings: optional dict receiving the seconds spent in ``"draw"``, ``"trace"`` and
             ``"update"`` (summed over threads; for benchmarks).
         share_weight: (P,) float64 every point's weight of its share group's evidence (a rule
