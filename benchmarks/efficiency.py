@@ -14,6 +14,9 @@ candidate relative to a traced ray.
 
 Times are steady state (each sampler is warmed up once per scene: the first call of a process
 loads the compiled native engine from Numba's cache); the first call's time is reported apart.
+A sampler's time is the best of its ``--seeds`` + ``--extra-timings`` calls, which are interleaved
+with every other sampler's (a shared machine's noise only adds time, and it then falls on all
+samplers alike).
 """
 
 from __future__ import annotations
@@ -146,25 +149,34 @@ def run(args: argparse.Namespace) -> dict:
                  "ns_per_candidate": c_cand * 1e9, "ns_per_ray": c_ray * 1e9, "runs": {}}
         for budget in args.budgets:
             row: dict = {}
-            for label, sampler in samplers(built.env, args.candidate_cost, args.product_fraction, args.share_size).items():
+            chosen = samplers(built.env, args.candidate_cost, args.product_fraction, args.share_size)
+            for sampler in chosen.values():
                 ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=99, **opts)  # warm-up
-                errs, secs, traced, cands, cost = [], 0.0, 0, 0, 0.0
-                for seed in range(args.seeds):
-                    r = ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=seed, **opts)
-                    errs.append(rel_mse(r.irradiance, ref, ref_var))
-                    secs += r.seconds
-                    traced += int(r.traced.sum())
-                    cands += int(r.candidates.sum())
+            sums = {label: {"errs": [], "times": [], "traced": 0, "cands": 0, "cost": 0.0} for label in chosen}
+            # Seeds outside, samplers inside, and then more timed calls of seed 0: every sampler's
+            # calls are spread over the same stretch of the machine's load, and its time is the
+            # best of them (the gathers are tens of milliseconds; the machine's noise only adds).
+            for seed in range(args.seeds + args.extra_timings):
+                for label, sampler in chosen.items():
+                    r = ta.gather_irradiance(scene, pos, nrm, sampler, budget, seed=seed if seed < args.seeds else 0, **opts)
+                    acc = sums[label]
+                    acc["times"].append(r.seconds)
+                    if seed >= args.seeds:
+                        continue
+                    acc["errs"].append(rel_mse(r.irradiance, ref, ref_var))
+                    acc["traced"] += int(r.traced.sum())
+                    acc["cands"] += int(r.candidates.sum())
                     # Per point: its estimated variance (luminance, of the estimate) x its traced rays.
-                    cost = cost + luminance(r.variance.to(torch.float64)) * r.traced.to(torch.float64)
-                err = torch.stack(errs).mean(0)  # (P,)
+                    acc["cost"] = acc["cost"] + luminance(r.variance.to(torch.float64)) * r.traced.to(torch.float64)
+            for label, acc in sums.items():
+                err = torch.stack(acc["errs"]).mean(0)  # (P,)
                 row[label] = {
                     "err": err,
-                    "variance_x_traced": cost / args.seeds,
+                    "variance_x_traced": acc["cost"] / args.seeds,
                     "rel_mse": float(err.mean()),
-                    "seconds": secs / args.seeds,
-                    "traced_per_point": traced / args.seeds / len(pos),
-                    "candidates_per_point": cands / args.seeds / len(pos),
+                    "seconds": min(acc["times"]),
+                    "traced_per_point": acc["traced"] / args.seeds / len(pos),
+                    "candidates_per_point": acc["cands"] / args.seeds / len(pos),
                 }
             for label, base in BASE_OF.items():
                 a, b = row[label], row[base]
@@ -220,6 +232,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--scenes", nargs="+", default=list(BENCHMARK_SCENES), choices=list(BENCHMARK_SCENES))
     p.add_argument("--budgets", nargs="+", type=int, default=[64, 256])
     p.add_argument("--seeds", type=int, default=4)
+    p.add_argument("--extra-timings", type=int, default=4, help="timed calls of seed 0 besides the seeds' (a time is the best of all)")
     p.add_argument("--points-per-side", type=int, default=16)
     p.add_argument("--reference", type=int, default=65536, help="candidates per point of the reference")
     p.add_argument("--product-fraction", type=float, default=0.7, help="product share of the product-mis mixture (the rest cosine)")

@@ -604,12 +604,15 @@ def test_open_sky_rejects_almost_nothing(base: str) -> None:
 def test_settling_is_per_point_and_keeps_adapting_where_occluded(engine: str) -> None:
     """Points above a half-plane occluder (half their sky dimmed) keep adapting and reject; points
     beside it, under an open sky, settle and trace every candidate in the support, in the same gather.
-    Settled or not, every estimate is unbiased (z against the exact answers)."""
+    Settled or not, every estimate is unbiased (z against the exact answers). (A map of 4 rows:
+    its dark cells see enough rays to be rejected before ``SAVINGS_CANDIDATES``; at 8 rows they
+    do not, and the points settle on their savings, as the next test checks.)"""
     c = case("half_plane")
     P, M, seed = 256, 256, seed_of("settle", engine)
     pos, nrm = up_points(P)
     pos[P // 2:, 2] += 2.0  # above the half-plane (at height 1): nothing occludes them
-    r = gather_adaptive(c.scene, pos, nrm, AffinitySampler(ta.EnvironmentSampler(c.env), **EFFICIENT), M, seed=seed, engine=engine)
+    sampler = AffinitySampler(ta.EnvironmentSampler(c.env), **dict(EFFICIENT, resolution=4))
+    r = gather_adaptive(c.scene, pos, nrm, sampler, M, seed=seed, engine=engine)
     base = gather_adaptive(c.scene, pos, nrm, ta.EnvironmentSampler(c.env), M, seed=seed, engine=engine)
     assert_sane(r, M)
     free = slice(P // 2, P)
@@ -620,6 +623,33 @@ def test_settling_is_per_point_and_keeps_adapting_where_occluded(engine: str) ->
     exact = torch.full((P,), math.pi, dtype=torch.float64)
     exact[shaded] = c.reference
     assert_unbiased(r.irradiance[:, 0] - exact, 0.0, z_max=4.0, what=f"settle, {engine}")
+
+
+def test_points_whose_roulette_saves_little_settle() -> None:
+    """Under the half-plane with a constant sky the base's relative variance is low, so in a map
+    of 16 rows a dark cell is rejected only after a few rays of its own: by ``SAVINGS_CANDIDATES``
+    the rule has rejected under ``MIN_SAVINGS`` of the candidates in expectation. With
+    ``adapt="auto"`` every point settles there (a = 1, no map cost) and traces every later
+    candidate in the support; ``adapt="always"`` keeps rejecting, slowly. Both unbiased, and the
+    native engine makes the same decisions as the torch reference (the same rays and estimates)."""
+    c = case("half_plane")
+    P, M, seed = 256, 256, seed_of("savings")
+    pos, nrm = up_points(P)
+    base = gather_adaptive(c.scene, pos, nrm, ta.EnvironmentSampler(c.env), M, seed=seed)
+    rejected = {}
+    for adapt in ("auto", "always"):
+        sampler = AffinitySampler(ta.EnvironmentSampler(c.env), adapt=adapt, **dict(EFFICIENT, resolution=16))
+        reference = gather_adaptive(c.scene, pos, nrm, sampler, M, seed=seed, engine="torch")
+        settled = sampler.rule.settled.double().mean().item()  # one tile: the rule's state is every point's
+        assert settled == (1.0 if adapt == "auto" else 0.0), (adapt, settled)
+        r = gather_adaptive(c.scene, pos, nrm, sampler, M, seed=seed)
+        assert_sane(r, M)
+        assert torch.equal(r.traced, reference.traced), adapt
+        torch.testing.assert_close(r.irradiance, reference.irradiance, rtol=1e-12, atol=0)
+        assert_unbiased(r.irradiance[:, 0], c.reference, z_max=4.0, what=f"savings, {adapt}")
+        rejected[adapt] = (base.traced.sum() - r.traced.sum()).item()
+    assert rejected["always"] > 0.005 * base.traced.sum().item()  # the rule does reject, slowly
+    assert rejected["auto"] < 0.1 * rejected["always"], rejected
 
 
 @pytest.mark.parametrize("engine", ["native", "torch"])
@@ -780,7 +810,7 @@ def test_round_sizes(base: str, rule: str) -> None:
     used for round size 1.)"""
     c = case("half_plane")
     P, M, seed = 300, 256, seed_of("rounds", base, rule)
-    kwargs = dict(EFFICIENT) if rule == "efficient" else dict(PAPER_DEFAULT)
+    kwargs = dict(EFFICIENT_ALWAYS) if rule == "efficient" else dict(PAPER_DEFAULT)  # (at 8 rows the points would settle on their savings)
     one = gather(c, AffinitySampler(make_base(base, c.env), round_size=1, **kwargs), P, M, seed)
     assert_sane(one, M)
     assert detectable_relative_bias(one.irradiance[:, 0], c.reference) < 0.01

@@ -213,8 +213,9 @@ def gather_rounds(
                         slots[idx], pixels[:, idx], a[idx], returned, Le_predicted,
                         luminance(returned.to(torch.float64)) * base_weight, luminance(Le_predicted.to(torch.float64)) * base_weight,
                     ))
-                if rule is not None:
-                    rule.count(active, counted.sum(1))
+                if rule is not None:  # 1 - a of the counted candidates that met the rule (in the support, not dark)
+                    met = counted & (rec.weight > 0).reshape(A, K) & (True if dark is None else ~dark.reshape(A, K))
+                    rule.count(active, counted.sum(1), torch.where(met, 1.0 - a.reshape(A, K), 0.0).sum(1))
                 moments.add(ra, L.view(A, K, 3), w.view(A, K), counted)
                 done[active] += counted.sum(1)
                 n_traced[active] += counts

@@ -83,7 +83,7 @@ class _Rule:
     round_size: int | None
     share: int  # points per share group (0: none)
     pilot: int  # pilot candidates per point (share="pilot"; 0: none)
-    params: np.ndarray  # (5,) prior, tol, floor, cost, settle_after (negative: never)
+    params: np.ndarray  # (7,) prior, tol, floor, cost, settle_after, savings_after (negative: never), min_savings
     heights: np.ndarray  # (levels,) int64
     offsets: np.ndarray  # (levels,) int64
     a_min: np.ndarray  # (levels,) float64
@@ -115,7 +115,7 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
     rule = None
     if not isinstance(sampler, AffinitySampler):
         heights = [1]
-        kind, round_size, params, a_min = K.NO_RULE, None, np.array([0.0, 0.0, 0.0, 0.0, -1.0]), [1.0]
+        kind, round_size, params, a_min = K.NO_RULE, None, np.array([0.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0]), [1.0]
     else:
         rule = sampler.rule
         if rule.env is not env:
@@ -124,11 +124,12 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
         if type(rule) is PaperRule and rule.rating is luminance_ratio:
             heights = level_heights(rule.height, rule.levels)
             a_min = level_a_min(heights, rule.tol)
-            kind, params = K.PAPER, np.array([rule.prior, rule.tol, 0.0, 0.0, -1.0])
+            kind, params = K.PAPER, np.array([rule.prior, rule.tol, 0.0, 0.0, -1.0, -1.0, 0.0])
         elif type(rule) is EfficiencyRule:
             heights, a_min = [rule.height], [1.0]
             settle = -1.0 if rule.settle_after is None else float(rule.settle_after)
-            kind, params = K.EFFICIENT, np.array([rule.prior, 0.0, rule.floor, rule.cost, settle])
+            savings = -1.0 if rule.savings_after is None else float(rule.savings_after)
+            kind, params = K.EFFICIENT, np.array([rule.prior, 0.0, rule.floor, rule.cost, settle, savings, rule.min_savings])
         else:
             return None
     offsets = np.array(level_offsets(heights), np.int64)

@@ -22,8 +22,8 @@ from numba import njit
 
 ENV, COSINE, MIXTURE = 0, 1, 2
 NO_RULE, PAPER, EFFICIENT = 0, 1, 2
-DIMMED, SETTLED, VISIBLE = 5, 6, 7  # columns of the efficient rule's per-point stats
-STATS = 8
+DIMMED, SETTLED, VISIBLE, SAVED = 5, 6, 7, 8  # columns of the efficient rule's per-point stats
+STATS = 9
 HALTON, RANDOM = 0, 1
 CANDIDATES, TRACED = 0, 1
 
@@ -438,9 +438,12 @@ def draw_round(
             ``sum w``, and the efficient rule's ``sum u_pred^2 w``), one cache line each; a
             record whose epoch is not its slot's is empty; stats: (G, STATS) float64 per-slot
             sums of the efficient rule (candidates, u / a, u^2 / a, u_pred^2 / a, 1 / a), then its
-            count of dimmed rays, whether it is settled, and the sum v / a of its rays' visibility (``samplers.affinity.EfficiencyRule``);
-            rule_f: (5,) float64 (prior, tol, floor, cost, candidates after which a point that has
-            seen no dimmed ray settles; negative: never); heights, offsets, a_min: (levels,) the pyramid
+            count of dimmed rays, whether it is settled, the sum v / a of its rays' visibility, and
+            the sum 1 - a of its candidates' rejection chances (``samplers.affinity.EfficiencyRule``);
+            rule_f: (7,) float64 (prior, tol, floor, cost, candidates after which a point that has
+            seen no dimmed ray settles (negative: never), candidates after which a point saving
+            too few rays settles (negative: never), and the fewest expected rejections per
+            candidate that keep it adapting); heights, offsets, a_min: (levels,) the pyramid
             (one level for the efficient rule); row_terms, col_cells: (levels, H) and
             (levels, W) int64: ``offset + cell row * 2h`` of every environment row and the cell
             column of every column (``affinity_map.cell_tables``), nested:
@@ -533,6 +536,7 @@ def draw_round(
             k_max = K if K < cap else cap
         kept = 0
         n_counted = 0
+        saved = 0.0  # sum of 1 - a over the round's candidates that met the rule
         for j in range(k_max):
             if budget == TRACED and kept >= remaining:
                 break
@@ -622,6 +626,7 @@ def draw_round(
             if rule_kind != NO_RULE:
                 if not (a > 0.0 and a <= 1.0):  # also catches NaN
                     return -1
+                saved += 1.0 - a
                 if a < 1.0 and not (hash_unit(hr, c) < a):  # xi < 1 always: no uniform needed at a = 1
                     continue
             # Kept: append the ray.
@@ -650,6 +655,8 @@ def draw_round(
             n_rays += 1
             kept += 1
         counted[g] = n_counted
+        if rule_kind == EFFICIENT:
+            stats[g, SAVED] += saved
     return n_rays
 
 
@@ -681,7 +688,7 @@ def update_round(
     """
     G = points.shape[0]
     levels = heights.shape[0]
-    settle_after = rule_f[4]
+    settle_after, savings_after, min_savings = rule_f[4], rule_f[5], rule_f[6]
     fine_levels, pixels_per_slot = map_layout(heights, nested)
     # The moments' shift: the value of each point's very first candidate.
     for g in range(G):
@@ -808,6 +815,8 @@ def update_round(
                 inv_a = stats[g, 4]
                 if inv_a > 0 and inv_a - stats[g, VISIBLE] < (rule_f[3] - 1.0) * inv_a:
                     stats[g, SETTLED] = 1.0  # too little of its base is occluded for roulette to pay
+                if savings_after >= 0 and stats[g, 0] >= savings_after and stats[g, SAVED] < min_savings * stats[g, 0]:
+                    stats[g, SETTLED] = 1.0  # its roulette rejects too few candidates to pay for its map
                 if stats[g, 0] - c < settle_after:
                     check[g] = 1
                     checking += 1

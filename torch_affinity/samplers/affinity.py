@@ -70,6 +70,14 @@ SETTLE_CANDIDATES = 16
 """Fewest candidates after which a point that has seen no dimmed ray settles (``adapt="auto"``):
 a direction set occluded half the time goes unseen by 16 rays with probability 2^-16."""
 
+SAVINGS_CANDIDATES = 64
+"""Candidates after which a point whose roulette rejects fewer than :data:`MIN_SAVINGS` of them
+(in expectation, ``sum (1 - a) / n``) settles (``adapt="auto"``)."""
+
+MIN_SAVINGS = 0.01
+"""Fewest expected rejections per candidate that keep a point adapting after
+:data:`SAVINGS_CANDIDATES` candidates: below it the map costs more than the rays it saves."""
+
 
 def luminance_ratio(L: torch.Tensor, Le: torch.Tensor) -> torch.Tensor:
     """Default rating: ``lum(L) / lum(Le)`` of returned ``L`` (N, 3) over predicted ``Le`` (N, 3).
@@ -119,7 +127,7 @@ class PaperRule:
             raise ValueError("ratings must be finite and non-negative")
         self.map.update(feedback.slots, None, r, 1.0 / feedback.a, feedback.pixels)
 
-    def count(self, slots: torch.Tensor, candidates: torch.Tensor) -> None:
+    def count(self, slots: torch.Tensor, candidates: torch.Tensor, saved: torch.Tensor) -> None:
         """The paper's rule keeps no per-point statistics."""
 
 
@@ -209,7 +217,7 @@ class EfficiencyRule:
 
     def __init__(
         self, height: int, floor: float, candidate_cost: float, prior: float, env: EnvironmentMap | None = None, settle_after: int | None = None,
-        share: int = 0, equal_area: bool = False, pilot: int = 0,
+        share: int = 0, equal_area: bool = False, pilot: int = 0, savings_after: int | None = None, min_savings: float = MIN_SAVINGS,
     ) -> None:
         from ..validation import check_float
 
@@ -220,6 +228,8 @@ class EfficiencyRule:
         self.cost = 1.0 + float(candidate_cost)  # of a traced candidate, in rays
         self.env = env
         self.settle_after = settle_after  # None: never settle
+        self.savings_after = savings_after  # None: never settle on savings
+        self.min_savings = float(min_savings)
         self.share = int(share)  # points per share group (0: each point learns alone)
         self.equal_area = bool(equal_area)
         self.pilot = int(pilot)  # pilot candidates per point filling the group maps first (0: none)
@@ -239,6 +249,7 @@ class EfficiencyRule:
         self.dimmed = torch.zeros(n_slots, dtype=torch.float64)  # traced rays that returned less than predicted
         self.visible = torch.zeros(n_slots, dtype=torch.float64)  # sum v / a of the visibility v = min(1, returned / predicted)
         self.settled = torch.zeros(n_slots, dtype=torch.bool)
+        self.saved = torch.zeros(n_slots, dtype=torch.float64)  # sum 1 - a: expected rejections
         self._round = (torch.zeros(0, dtype=torch.int64), torch.zeros(1, 0, dtype=torch.int64))  # this round's learning rays: slots, cells
         if self.share:
             groups = -(-n_slots // self.share)
@@ -325,20 +336,25 @@ class EfficiencyRule:
         self.m2_predicted.index_add_(0, slots, u_pred * u_pred / a)
         self.inv_a.index_add_(0, slots, w)
 
-    def count(self, slots: torch.Tensor, candidates: torch.Tensor) -> None:
-        """Add the round's counted candidates (A,) of points ``slots`` (A,), and settle the points
+    def count(self, slots: torch.Tensor, candidates: torch.Tensor, saved: torch.Tensor) -> None:
+        """Add the round's counted candidates (A,) and their sums ``saved`` (A,) float64 of
+        ``1 - a`` (over those that met the rule) of points ``slots`` (A,), and settle the points
         that reach ``settle_after`` candidates without a dimmed ray, or with every ray of the
         round in a cell holding all of their predicted second moment, or, from then on, whose
         rays show less of their base's candidates occluded than a candidate costs (roulette
-        could not pay for its map): a = 1 for them from then on."""
+        could not pay for its map), or, from ``savings_after`` candidates on, whose roulette
+        rejects fewer than ``min_savings`` of their candidates: a = 1 for them from then on."""
         before = self.n[slots].clone()
         self.n[slots] += candidates.to(torch.float64)
+        self.saved[slots] += saved
         round_slots, round_pixels = self._round
         self._round = (round_slots[:0], round_pixels[:, :0])
         if self.settle_after is None:
             return
-        inv_a = self.inv_a[slots]
-        cheap = (self.n[slots] >= self.settle_after) & (inv_a > 0) & (inv_a - self.visible[slots] < (self.cost - 1.0) * inv_a)
+        n, inv_a = self.n[slots], self.inv_a[slots]
+        cheap = (n >= self.settle_after) & (inv_a > 0) & (inv_a - self.visible[slots] < (self.cost - 1.0) * inv_a)
+        if self.savings_after is not None:
+            cheap |= (n >= self.savings_after) & (self.saved[slots] < self.min_savings * n)
         self.settled[slots] |= cheap
         # The settle check, once, in the round a point reaches settle_after candidates: it settles
         # if no ray has been dimmed, or if every ray of the round fell in a cell holding all of
@@ -387,7 +403,9 @@ class AffinitySampler:
             that round's rays fell in one cell holding all of its predicted light (a one-pixel sun),
             or, at the end of any later round, when its rays show less of the base's candidates
             occluded than ``candidate_cost`` (``sum (1 - v) / a < candidate_cost sum 1 / a``, v the
-            visibility of a traced ray: roulette could not save enough rays to pay for the map):
+            visibility of a traced ray: roulette could not save enough rays to pay for the map),
+            or, from :data:`SAVINGS_CANDIDATES` candidates on, when its roulette has rejected
+            fewer than :data:`MIN_SAVINGS` of its candidates in expectation (``sum (1 - a) / n``):
             it keeps a = 1 for the rest of its candidates and pays no map cost, and a group of
             points that have all settled runs in the base sampler's rounds. The decision depends
             on earlier rounds only, so the estimate stays unbiased. ``"always"``: every point
@@ -464,6 +482,7 @@ class AffinitySampler:
             if levels not in (None, 1):
                 raise ValueError(f"levels applies to the paper rule only: the efficient rule uses one map level, got levels={levels}")
             settle_after = max(self.round_size, SETTLE_CANDIDATES) if adapt == "auto" else None
+            savings_after = SAVINGS_CANDIDATES if adapt == "auto" else None
             if cells == "equal-area" and (env is None or env.width % (2 * (resolution or 32))):
                 raise ValueError(
                     "cells='equal-area' needs a base that reports environment pixels and a map whose width is a multiple of "
@@ -471,7 +490,7 @@ class AffinitySampler:
                 )
             self.rule = EfficiencyRule(
                 resolution or 32, floor, candidate_cost, EFFICIENT_PRIOR if prior is None else prior, env, settle_after, share_size if share != "none" else 0,
-                cells == "equal-area", pilot_candidates if share == "pilot" else 0,
+                cells == "equal-area", pilot_candidates if share == "pilot" else 0, savings_after,
             )
         self.resolution = self.rule.height
 
@@ -513,4 +532,4 @@ class AffinitySampler:
         return self.base.pdf(wi, n)
 
 
-__all__ = ["SETTLE_CANDIDATES", "AffinitySampler", "EfficiencyRule", "MIN_AFFINITY", "PaperRule", "luminance_ratio"]
+__all__ = ["MIN_SAVINGS", "SAVINGS_CANDIDATES", "SETTLE_CANDIDATES", "AffinitySampler", "EfficiencyRule", "MIN_AFFINITY", "PaperRule", "luminance_ratio"]

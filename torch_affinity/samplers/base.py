@@ -68,6 +68,7 @@ class AcceptanceRule(Protocol):
         """Learn from a round's traced rays."""
         ...
 
-    def count(self, slots: torch.Tensor, candidates: torch.Tensor) -> None:
-        """Add the round's counted candidates (A,) int64 of points ``slots`` (A,)."""
+    def count(self, slots: torch.Tensor, candidates: torch.Tensor, saved: torch.Tensor) -> None:
+        """Add the round's counted candidates (A,) int64 of points ``slots`` (A,), and the sums
+        (A,) float64 of ``1 - a`` over those of them that met the rule."""
         ...
