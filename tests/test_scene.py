@@ -157,6 +157,22 @@ def two_meshes() -> tuple[trimesh.Trimesh, trimesh.Trimesh]:
     return a, b
 
 
+@pytest.mark.parametrize("engine", ["native", "torch"])
+def test_a_gather_builds_only_its_engines_embree_scene(engine: str) -> None:
+    """The native engine queries its own Embree scene and the torch engine embreex's: each is
+    built on first use, so a gather builds one BVH (and both engines then agree on the scene)."""
+    import torch_affinity as ta
+
+    scene = Scene.from_trimesh(asymmetric_mesh())
+    assert scene._native is None and scene._embreex is None
+    pos = torch.tensor([[0.0, 0.0, -2.0], [2.0, 0.0, 0.0]])
+    nrm = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    env = ta.EnvironmentMap(torch.ones(8, 16, 3))
+    r = ta.gather_irradiance(scene, pos, nrm, ta.EnvironmentSampler(env), 64, engine=engine)
+    assert (scene._native is not None, scene._embreex is not None) == ((True, False) if engine == "native" else (False, True))
+    assert r.traced.sum() > 0 and bool((r.irradiance[0] < r.irradiance[1]).all())  # the first point faces the mesh
+
+
 def test_hit_radiance_two_meshes() -> None:
     a, b = two_meshes()
     scene = Scene.from_trimesh([a, b], radiance=[[1, 2, 3], [0, 0, 0]], threads=1)

@@ -88,9 +88,6 @@ class Scene:
         radiance: np.ndarray | None = None,
         threads: int | None = None,
     ) -> None:
-        from embreex import rtcore_scene
-        from embreex.mesh_construction import TriangleMesh
-
         from .validation import check_mesh_arrays, check_mesh_radiance, check_threads
 
         vertices, faces = check_mesh_arrays(vertices, faces)
@@ -112,14 +109,14 @@ class Scene:
         self.radiance = torch.from_numpy(radiance)
         self.emissive = bool((radiance > 0).any())
         self._face_radiance = self.radiance[torch.from_numpy(self.mesh_ids)]
-        self._native = None  # the native engine's Embree scene, built on first use
-        self._native_lock = threading.Lock()
-        self._embree = rtcore_scene.EmbreeScene()
-        TriangleMesh(self._embree, vertices, faces)
+        # The two Embree scenes are built on first use: the native engine's (``native_embree``)
+        # and embreex's (``_embree``: the torch engine, the camera, ``occluded``), so a gather
+        # builds one BVH, not two (1.3 s of embreex's for 1.3 M triangles).
+        self._native = None
+        self._embreex = None
+        self._build_lock = threading.Lock()
         self.threads = max(1, threads or os.cpu_count() or 1)
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
-        # Build the BVH now, before the first real query.
-        self._embree.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32), query="OCCLUDED")
 
     @classmethod
     def from_trimesh(
@@ -182,13 +179,14 @@ class Scene:
 
     def native_embree(self) -> EmbreeScene:
         """The same triangles as an Embree scene the native engine queries from compiled code
-        (:class:`~torch_affinity.native.embree.EmbreeScene`), built on first use and kept (a
-        second copy of the triangles and their BVH, beside embreex's).
+        (:class:`~torch_affinity.native.embree.EmbreeScene`), built on first use and kept (its
+        own copy of the triangles and BVH; embreex's, for the torch engine and the camera, is
+        built only if they are used).
 
         Raises:
             RuntimeError: Embree's library cannot be loaded.
         """
-        with self._native_lock:
+        with self._build_lock:
             if self._native is None:
                 from .native.embree import EmbreeScene
 
@@ -196,16 +194,32 @@ class Scene:
             return self._native
 
     @property
+    def _embree(self):
+        """embreex's scene of the triangles (``rtcore_scene.EmbreeScene``), built on first use
+        with its BVH (before the first real query, so that threads do not race to build it)."""
+        with self._build_lock:
+            if self._embreex is None:
+                from embreex import rtcore_scene
+                from embreex.mesh_construction import TriangleMesh
+
+                scene = rtcore_scene.EmbreeScene()
+                TriangleMesh(scene, self.vertices, self.faces)
+                scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32), query="OCCLUDED")
+                self._embreex = scene
+            return self._embreex
+
+    @property
     def n_triangles(self) -> int:
         return len(self.faces)
 
     def _run(self, origins: np.ndarray, directions: np.ndarray, query: str) -> np.ndarray:
         n = len(origins)
+        embree = self._embree
         if self._pool is None or n < 2 * _MIN_CHUNK:
-            return self._embree.run(origins, directions, query=query)
+            return embree.run(origins, directions, query=query)
         bounds = np.linspace(0, n, self.threads + 1).astype(np.int64)
         parts = self._pool.map(
-            lambda k: self._embree.run(origins[bounds[k] : bounds[k + 1]], directions[bounds[k] : bounds[k + 1]], query=query),
+            lambda k: embree.run(origins[bounds[k] : bounds[k + 1]], directions[bounds[k] : bounds[k + 1]], query=query),
             range(self.threads),
         )
         return np.concatenate(list(parts))
