@@ -57,6 +57,22 @@ def test_native_scene_answers_as_embreex(name: str) -> None:
     np.testing.assert_array_equal(prim >= 0, occluded == 1)
 
 
+@pytest.mark.parametrize("name", list(SCENES))
+def test_closest_hits_and_distances_as_embreex(name: str) -> None:
+    """``EmbreeScene.closest_hits`` (the camera's primary rays): embreex's closest triangle and
+    hit distance for every ray, ``FAR`` where nothing is hit."""
+    make, centre, spread = SCENES[name]
+    scene = make()
+    o, d = random_rays(20_000, 7, centre, spread)
+    out = scene._embree.run(o, d, query="INTERSECT", output=True)
+    prim, tfar = scene.native_embree().closest_hits(o, d)
+    np.testing.assert_array_equal(prim, out["primID"])
+    hit = prim >= 0
+    assert 0.05 < hit.mean() < 0.995
+    np.testing.assert_array_equal(tfar[hit], out["tfar"][hit])
+    assert (tfar[~hit] == K.FAR).all()
+
+
 def test_closest_triangle_and_rays_that_start_on_a_face() -> None:
     """Two stacked slabs: the nearer one is reported, a ray above both going up hits nothing, and
     a ray starting on a face (tnear 0: it may report that face), a grazing and axis-aligned rays
@@ -97,7 +113,7 @@ def test_no_scene_traces_nothing() -> None:
     """Without occluders (scene 0) every ray is free and no Embree function is called."""
     o, d = random_rays(10, 1, (0.0, 0.0, 0.0), 1.0)
     hit = np.zeros(10, np.int32)
-    K.trace_rays(10, o, d, hit, False, 0, E.NO_RAYS, E.NO_RAYS, np.zeros(K.RAY_WORDS, np.uint32))
+    K.trace_rays(10, o, d, hit, False, 0, E.NO_RAYS, E.NO_RAYS, np.zeros(K.RAY_WORDS, np.uint32), None)
     assert (hit == -1).all()
 
 

@@ -150,11 +150,11 @@ def primary_hits(scene: Scene | None, camera: PinholeCamera) -> Hits:
     distance = torch.full((n,), math.inf, dtype=torch.float64)
     if scene is None:
         return Hits(mask, position, normal, mesh_id, face, distance)
-    out = scene._embree.run(origins.numpy(), directions.numpy(), query="INTERSECT", output=True)
-    prim = torch.from_numpy(out["primID"].astype(np.int64))
+    hit, tfar = scene.native_embree().closest_hits(origins.numpy(), directions.numpy())  # the gathers' own Embree scene
+    prim = torch.from_numpy(hit.astype(np.int64))
     mask = prim >= 0
     idx = prim[mask]
-    t = torch.from_numpy(out["tfar"].astype(np.float64))[mask]
+    t = torch.from_numpy(tfar.astype(np.float64))[mask]
     d = directions.to(torch.float64)[mask]
     position[mask] = origins.to(torch.float64)[mask] + t[:, None] * d
     tri = torch.from_numpy(scene.vertices.astype(np.float64))[torch.from_numpy(scene.faces.astype(np.int64))[idx]]  # (n, 3, 3)

@@ -168,9 +168,23 @@ class EmbreeScene:
 
         hit = np.empty(len(origins), np.int32)
         kernels.trace_rays(
-            len(origins), origins, directions, hit, closest, self.scene, self.occluded1, self.intersect1, np.zeros(kernels.RAY_WORDS, np.uint32)
+            len(origins), origins, directions, hit, closest, self.scene, self.occluded1, self.intersect1, np.zeros(kernels.RAY_WORDS, np.uint32), None
         )
         return hit
+
+    def closest_hits(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The triangle each ray (N, 3) float32 hits first, or -1, as (N,) int32, and its distance
+        along the ray, (N,) float32 (``kernels.FAR`` where nothing is hit)."""
+        from . import kernels
+
+        origins = np.ascontiguousarray(origins, np.float32)
+        directions = np.ascontiguousarray(directions, np.float32)
+        hit = np.empty(len(origins), np.int32)
+        distance = np.full(len(origins), kernels.FAR, np.float32)
+        kernels.trace_rays(
+            len(origins), origins, directions, hit, True, self.scene, self.occluded1, self.intersect1, np.zeros(kernels.RAY_WORDS, np.uint32), distance
+        )
+        return hit, distance
 
     def __del__(self) -> None:
         lib = getattr(self, "_lib", None)

@@ -858,10 +858,11 @@ FAR = 1e37  # the far end of every ray, as embreex sets it
 
 
 @_inline
-def trace_rays(n, ray_o, ray_d, hit, emissive, scene, occluded1, intersect1, rayhit):
+def trace_rays(n, ray_o, ray_d, hit, emissive, scene, occluded1, intersect1, rayhit, distance):
     """Trace the round's ``n`` rays with Embree's single-ray queries into ``hit`` (int32):
     OCCLUDED 0 hit and -1 free, INTERSECT the primitive id or -1 (embreex's convention), and -1
-    for every ray without a scene (``scene`` 0). ``rayhit``: (:data:`RAY_WORDS`,) uint32 scratch."""
+    for every ray without a scene (``scene`` 0). ``rayhit``: (:data:`RAY_WORDS`,) uint32 scratch.
+    ``distance``: None, or (n,) float32 for INTERSECT's hit distances (:data:`FAR` on a miss)."""
     if scene == 0:
         for r in range(n):
             hit[r] = -1
@@ -880,6 +881,8 @@ def trace_rays(n, ray_o, ray_d, hit, emissive, scene, occluded1, intersect1, ray
             words[17], words[18], words[19] = NO_HIT, NO_HIT, NO_HIT  # primID, geomID, instID
             intersect1(scene, address, 0)
             hit[r] = -1 if words[17] == NO_HIT else np.int32(words[17])
+            if distance is not None:
+                distance[r] = f[8]
         else:
             occluded1(scene, address, 0)
             hit[r] = 0 if f[8] < 0.0 else -1  # Embree sets tfar to -inf on a hit
@@ -996,7 +999,7 @@ def run_groups(
         if n < 0:
             return -1
         t1 = now(clock, timespec) if clocked else 0.0
-        trace_rays(n, ray_o, ray_d, hit, emissive, scene, occluded1, intersect1, rayhit)
+        trace_rays(n, ray_o, ray_d, hit, emissive, scene, occluded1, intersect1, rayhit, None)
         t2 = now(clock, timespec) if clocked else 0.0
         still = update_round(
             points, act, bud, gl, lim, n, hit, emissive, face_radiance,
