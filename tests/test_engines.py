@@ -118,6 +118,34 @@ def test_independent_of_threads_and_groups(room, threads: int, group: int) -> No
     assert torch.equal(ref.traced, got.traced) and torch.equal(ref.candidates, got.candidates)
 
 
+def test_gathers_from_two_threads_at_once(room, shadow) -> None:
+    """The native engine's worker threads are started once and shared: two gathers called at
+    the same time from two threads (each on two workers) give what each gives alone."""
+    import threading
+
+    jobs = {
+        "room": (room.scene(), room.positions, room.normals, samplers(room.env)["efficient(mis)"]),
+        "shadow": (shadow.scene(), shadow.positions, shadow.normals, samplers(shadow.env)["efficient(env)"]),
+    }
+    alone = {k: ta.gather_irradiance(sc, p, n, make(), 96, seed=5, threads=2, group_size=8) for k, (sc, p, n, make) in jobs.items()}
+    together: dict = {}
+    start = threading.Barrier(len(jobs))
+
+    def run(key: str) -> None:
+        sc, p, n, make = jobs[key]
+        sampler = make()
+        start.wait()
+        together[key] = ta.gather_irradiance(sc, p, n, sampler, 96, seed=5, threads=2, group_size=8)
+
+    callers = [threading.Thread(target=run, args=(k,)) for k in jobs]
+    for t in callers:
+        t.start()
+    for t in callers:
+        t.join()
+    for key in jobs:
+        assert torch.equal(alone[key].irradiance, together[key].irradiance) and torch.equal(alone[key].traced, together[key].traced), key
+
+
 def test_kept_workspaces_give_the_same_results(room, shadow) -> None:
     """The native engine keeps its group workspaces (maps, ray buffers) between gathers: a
     gather after others of the same and of other shapes (sharing, another map, another scene)

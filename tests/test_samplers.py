@@ -747,6 +747,21 @@ def test_halton_unshifted_values_are_radical_inverses() -> None:
     assert float(d.abs().max()) < 1e-12
 
 
+def test_stream_keys_are_the_tensor_hash_of_their_index() -> None:
+    """``stream_key`` hashes in Python integers what ``hash32`` hashes in int64 tensors (seeds
+    of any size and sign, every stream and dimension), and its known values do not move."""
+    from torch_affinity.sequences import _MASK32, hash32, stream_key
+
+    gen = torch.Generator().manual_seed(0)
+    seeds = torch.randint(-(2**40), 2**40, (300,), generator=gen).tolist() + [0, 1, -1, 2**31 - 1, 2**62]
+    for seed in seeds:
+        for stream in range(9):
+            for dim in range(3):
+                index = (seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D) & _MASK32
+                assert stream_key(seed, stream, dim) == int(hash32(torch.tensor(index))), (seed, stream, dim)
+    assert [stream_key(0, 0, 0), stream_key(1, 0, 1), stream_key(7, 8, 0), stream_key(123456789, 1, 1)] == [0, 789638696, 972738599, 846943751]
+
+
 def test_halton_per_point_shifts_differ_and_are_uniform() -> None:
     seq = HaltonSequence(2, seed=3)
     P = 4096

@@ -14,13 +14,28 @@ PROGRESS_CANDIDATES = 1 << 22
 """Gathers of more candidates than this (about 2 s or more) show a progress bar on stderr."""
 
 
+class _NoBar:
+    """What :func:`progress_bar` returns when disabled: a context whose ``update`` does nothing."""
+
+    def __enter__(self) -> _NoBar:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+    def update(self, n: int = 1) -> None:
+        return None
+
+
 def progress_bar(total: int, unit: str, enabled: bool):
-    """A tqdm bar on stderr, shown only after 2 s (``enabled`` False: never)."""
+    """A tqdm bar on stderr, shown only after 2 s (``enabled`` False: never, and no tqdm is made)."""
+    if not enabled:
+        return _NoBar()
     import sys
 
     from tqdm import tqdm
 
-    return tqdm(total=total, unit=unit, file=sys.stderr, delay=2.0, leave=False, disable=not enabled, desc="gather")
+    return tqdm(total=total, unit=unit, file=sys.stderr, delay=2.0, leave=False, desc="gather")
 
 
 @dataclass

@@ -42,8 +42,14 @@ def _hash_to_unit(point_hash: torch.Tensor, counter: torch.Tensor) -> torch.Tens
 
 
 def stream_key(seed: int, stream: int, dim: int) -> int:
-    """The 32-bit key of one (seed, stream, dimension): point ``p``'s numbers there hash ``p ^ key``."""
-    return int(hash32(torch.as_tensor((seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D) & _MASK32)))
+    """The 32-bit key of one (seed, stream, dimension): point ``p``'s numbers there hash ``p ^ key``
+    (:func:`hash32` of one value, in Python integers)."""
+    x = (seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D) & _MASK32
+    x ^= x >> 16
+    x = (x * 0x7FEB352D) & _MASK32
+    x ^= x >> 15
+    x = (x * 0x846CA68B) & _MASK32
+    return x ^ (x >> 16)
 
 
 def hash_uniform(seed: int, stream: int, point: torch.Tensor, counter: torch.Tensor, dim: int) -> torch.Tensor:

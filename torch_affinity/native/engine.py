@@ -14,6 +14,7 @@ any group size and thread count; the arithmetic repeats the torch reference's
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 import threading
@@ -69,6 +70,14 @@ when another failed or the caller pressed Ctrl-C, and reports progress."""
 HALTON_TABLE = 1 << 16
 """Counters below this read the radical inverses from a table (the values HaltonSequence uses)."""
 
+
+@functools.cache
+def _halton_table(size: int) -> np.ndarray:
+    """The first ``size`` Halton points in bases 2 and 3, (size, 2) float64 (computed once per size;
+    the loop only reads it)."""
+    return np.ascontiguousarray(HaltonSequence(2)._points(size)[:size].numpy())
+
+
 @dataclass
 class _Base:
     kind: int
@@ -109,8 +118,19 @@ def _base(sampler) -> _Base | None:
     return None
 
 
+def _runs_rule(sampler, env: EnvironmentMap) -> bool:
+    """Whether the native loop runs the acceptance of ``sampler`` (any base sampler: a = 1)."""
+    if not isinstance(sampler, AffinitySampler):
+        return True
+    rule = sampler.rule
+    paper = type(rule) is PaperRule and rule.rating is luminance_ratio
+    return rule.env is env and (paper or type(rule) is EfficiencyRule)
+
+
 def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
     """The native description of the acceptance (a = 1 for a base sampler), or None."""
+    if not _runs_rule(sampler, env):
+        return None
     shape = (env.height, env.width)
     rule = None
     if not isinstance(sampler, AffinitySampler):
@@ -118,20 +138,16 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
         kind, round_size, params, a_min = K.NO_RULE, None, np.array([0.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0]), [1.0]
     else:
         rule = sampler.rule
-        if rule.env is not env:
-            return None
         round_size = sampler.round_size
-        if type(rule) is PaperRule and rule.rating is luminance_ratio:
+        if type(rule) is PaperRule:
             heights = level_heights(rule.height, rule.levels)
             a_min = level_a_min(heights, rule.tol)
             kind, params = K.PAPER, np.array([rule.prior, rule.tol, 0.0, 0.0, -1.0, -1.0, 0.0])
-        elif type(rule) is EfficiencyRule:
+        else:
             heights, a_min = [rule.height], [1.0]
             settle = -1.0 if rule.settle_after is None else float(rule.settle_after)
             savings = -1.0 if rule.savings_after is None else float(rule.savings_after)
             kind, params = K.EFFICIENT, np.array([rule.prior, 0.0, rule.floor, rule.cost, settle, savings, rule.min_savings])
-        else:
-            return None
     offsets = np.array(level_offsets(heights), np.int64)
     rows, cols, nested = cell_tables(heights, shape, kind == K.EFFICIENT and rule.equal_area)
     share = rule.share if kind == K.EFFICIENT else 0
@@ -191,7 +207,7 @@ def supports(sampler: DirectionSampler) -> bool:
     mixtures of either map technique with the cosine sampler (map technique first, one map), bare or under an :class:`AffinitySampler` with either rule and
     the default rating. Other samplers run on the torch engine."""
     base = _base(sampler.base if isinstance(sampler, AffinitySampler) else sampler)
-    return base is not None and _rule(sampler, base.env) is not None
+    return base is not None and _runs_rule(sampler, base.env)
 
 
 _announced = False
@@ -256,6 +272,20 @@ KEPT_WORKSPACE_BYTES = 1 << 26
 
 _free_workspaces: dict[tuple[int, int, int, int], list[_Workspace]] = {}
 _workspaces_lock = threading.Lock()
+
+
+_pools: dict[int, ThreadPoolExecutor] = {}
+_pools_lock = threading.Lock()
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    """The worker threads of gathers on ``threads`` threads, started once and kept (a pool
+    started and joined per gather cost about 0.5 ms)."""
+    with _pools_lock:
+        pool = _pools.get(threads)
+        if pool is None:
+            pool = _pools[threads] = ThreadPoolExecutor(threads, thread_name_prefix="torch_affinity")
+        return pool
 
 
 def _take_workspace(shape: tuple[int, int, int, int]) -> _Workspace:
@@ -394,7 +424,7 @@ def run(
 
     keys = stream_keys(seed)
     most = int(limit_np.max() if traced_budget else goal_np.max())
-    halton_table = np.ascontiguousarray(HaltonSequence(2)._points(min(most, HALTON_TABLE)).numpy())
+    halton_table = _halton_table(min(1 << max(most - 1, 63).bit_length(), HALTON_TABLE))  # a power of two: few sizes
 
     pixels = int((2 * rule.heights * rule.heights).sum())
     group, round_size = work_sizes(group_size, P, most, rule.round_size, pixels)
@@ -483,14 +513,19 @@ def run(
     if threads == 1 or len(tasks) == 1:
         run_points(0, P)
         return _with_pilot_rays(sums, scratch.traced if pilot_k else None)
-    with ThreadPoolExecutor(min(threads, len(tasks))) as pool:
-        futures = [pool.submit(run_points, b, e) for b, e in tasks]
-        try:
-            for future in futures:
-                future.result()
-        except BaseException:  # an error or Ctrl-C: the workers stop at their next call
-            stop.set()
-            for future in futures:
-                future.cancel()
-            raise
+    futures = [_pool(threads).submit(run_points, b, e) for b, e in tasks]
+    try:
+        for future in futures:
+            future.result()
+    except BaseException:  # an error or Ctrl-C: the workers stop at their next call
+        stop.set()
+        for future in futures:
+            future.cancel()
+        for future in futures:  # (the arrays they write are this gather's: wait for them)
+            if not future.cancelled():
+                try:
+                    future.result()
+                except BaseException:
+                    pass
+        raise
     return _with_pilot_rays(sums, scratch.traced if pilot_k else None)
