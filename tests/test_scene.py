@@ -173,6 +173,23 @@ def test_a_gather_builds_only_its_engines_embree_scene(engine: str) -> None:
     assert r.traced.sum() > 0 and bool((r.irradiance[0] < r.irradiance[1]).all())  # the first point faces the mesh
 
 
+def test_a_gather_on_arrays_does_not_import_trimesh() -> None:
+    """trimesh (and the SciPy it loads, 0.9 s) is imported only to read or merge meshes: a new
+    process that builds a Scene from arrays and gathers never imports it."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np, torch, torch_affinity as ta\n"
+        "v = np.array([[-1, -1, 1], [1, -1, 1], [0, 1, 1]], np.float32); f = np.array([[0, 1, 2]])\n"
+        "env = ta.EnvironmentMap(torch.ones(8, 16, 3))\n"
+        "r = ta.gather_irradiance(ta.Scene(v, f), torch.zeros(4, 3), torch.tensor([[0.0, 0.0, 1.0]]).expand(4, 3), ta.EnvironmentSampler(env), 32)\n"
+        "assert (r.irradiance < torch.pi).all() and 'trimesh' not in sys.modules, sorted(m for m in sys.modules if 'trimesh' in m)\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+
+
 def test_hit_radiance_two_meshes() -> None:
     a, b = two_meshes()
     scene = Scene.from_trimesh([a, b], radiance=[[1, 2, 3], [0, 0, 0]], threads=1)

@@ -16,9 +16,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-import trimesh
 
 if TYPE_CHECKING:
+    import trimesh
+
     from .native.embree import EmbreeScene
 
 DEFAULT_RAY_EPSILON = 1e-5
@@ -127,6 +128,8 @@ class Scene:
         ``radiance`` gives one RGB triple per mesh, in the order of the list or of the scene's
         geometry nodes (``Scene.dump()``); meshes without faces are dropped with their triple.
         """
+        import trimesh  # (imported on use: 0.9 s that a gather on arrays does not need)
+
         if isinstance(geometry, trimesh.Scene):
             meshes = [m for m in geometry.dump() if isinstance(m, trimesh.Trimesh)]
         elif isinstance(geometry, trimesh.Trimesh):
@@ -167,6 +170,8 @@ class Scene:
             raise ValueError(f"{path}: unsupported mesh format {suffix or '(no extension)'!r}: expected one of {', '.join(MESH_FORMATS)}")
         if os.path.getsize(path) == 0:
             raise ValueError(f"{path}: mesh file is empty (0 bytes)")
+        import trimesh
+
         try:
             loaded = trimesh.load(path, force="scene", process=False)
             geometry = [m for m in loaded.dump() if isinstance(m, trimesh.Trimesh)]

@@ -328,12 +328,13 @@ def covers_hemisphere(sampler: object) -> bool:
 def check_scene_and_sampler(scene: object, sampler: object) -> None:
     """Refuse a scene that is not a :class:`Scene`, a sampler that is not one, and a sampler that
     would be biased for the scene (emitting meshes and no hemisphere component)."""
-    import trimesh
+    import sys
 
     from .envmap import EnvironmentMap
     from .scene import Scene
 
-    if isinstance(scene, (trimesh.Trimesh, trimesh.Scene)):
+    trimesh = sys.modules.get("trimesh")  # (not imported: the scene cannot be one of its objects)
+    if trimesh is not None and isinstance(scene, (trimesh.Trimesh, trimesh.Scene)):
         raise ValueError("scene must be a torch_affinity.Scene (or None), got a trimesh object: wrap it with Scene.from_trimesh(mesh)")
     if scene is not None and not isinstance(scene, Scene):
         raise ValueError(f"scene must be a torch_affinity.Scene or None, got {type(scene).__name__}")
