@@ -21,8 +21,9 @@ ROULETTE_STREAM = 7
 _MASK32 = 0xFFFFFFFF
 
 
-def hash32(x: torch.Tensor) -> torch.Tensor:
-    """The "lowbias32" integer finaliser (C. Wellons) on int64 tensors holding 32-bit values; same shape.
+def hash32(x: torch.Tensor | int) -> torch.Tensor | int:
+    """The "lowbias32" integer finaliser (C. Wellons) on int64 tensors holding 32-bit values (same
+    shape), or on one Python integer (the same operations).
 
     Example:
         >>> hash32(torch.tensor([0, 1]))
@@ -44,12 +45,7 @@ def _hash_to_unit(point_hash: torch.Tensor, counter: torch.Tensor) -> torch.Tens
 def stream_key(seed: int, stream: int, dim: int) -> int:
     """The 32-bit key of one (seed, stream, dimension): point ``p``'s numbers there hash ``p ^ key``
     (:func:`hash32` of one value, in Python integers)."""
-    x = (seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D) & _MASK32
-    x ^= x >> 16
-    x = (x * 0x7FEB352D) & _MASK32
-    x ^= x >> 15
-    x = (x * 0x846CA68B) & _MASK32
-    return x ^ (x >> 16)
+    return hash32((seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D) & _MASK32)
 
 
 def hash_uniform(seed: int, stream: int, point: torch.Tensor, counter: torch.Tensor, dim: int) -> torch.Tensor:
