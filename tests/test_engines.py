@@ -146,6 +146,17 @@ def test_gathers_from_two_threads_at_once(room, shadow) -> None:
         assert torch.equal(alone[key].irradiance, together[key].irradiance) and torch.equal(alone[key].traced, together[key].traced), key
 
 
+def test_worker_pools_are_kept_for_a_few_thread_counts(room) -> None:
+    """Gathers on many thread counts give the same answers, and only the last
+    ``KEPT_POOLS`` counts keep their worker threads."""
+    scene, make = room.scene(), samplers(room.env)["env"]
+    ref = ta.gather_irradiance(scene, room.positions, room.normals, make(), 32, seed=1, threads=2)
+    for threads in (3, 4, 5, 6, 7, 2):
+        r = ta.gather_irradiance(scene, room.positions, room.normals, make(), 32, seed=1, threads=threads)
+        assert torch.equal(r.irradiance, ref.irradiance) and torch.equal(r.traced, ref.traced), threads
+    assert len(native._pools) <= native.KEPT_POOLS and 2 in native._pools
+
+
 def test_kept_workspaces_give_the_same_results(room, shadow) -> None:
     """The native engine keeps its group workspaces (maps, ray buffers) between gathers: a
     gather after others of the same and of other shapes (sharing, another map, another scene)

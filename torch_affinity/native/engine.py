@@ -278,12 +278,18 @@ _pools: dict[int, ThreadPoolExecutor] = {}
 _pools_lock = threading.Lock()
 
 
+KEPT_POOLS = 4
+"""Thread counts whose worker pools are kept (the oldest is let go beyond that)."""
+
+
 def _pool(threads: int) -> ThreadPoolExecutor:
-    """The worker threads of gathers on ``threads`` threads, started once and kept (a pool
-    started and joined per gather cost about 0.5 ms)."""
+    """The worker threads of gathers on ``threads`` threads, started as tasks need them and kept
+    (a pool started and joined per gather cost about 0.5 ms)."""
     with _pools_lock:
         pool = _pools.get(threads)
         if pool is None:
+            while len(_pools) >= KEPT_POOLS:  # its threads end once their queued work is done
+                _pools.pop(next(iter(_pools))).shutdown(wait=False)
             pool = _pools[threads] = ThreadPoolExecutor(threads, thread_name_prefix="torch_affinity")
         return pool
 
