@@ -188,8 +188,9 @@ def _add_gather(sub: argparse._SubParsersAction) -> None:
                    help="efficient rule: 'group' lets neighbouring points learn from each other's rays, 'pilot' adds a pilot pass "
                         "of 16 candidates a point that fills the groups' maps first (default none)")
     p.add_argument("--adapt", choices=("auto", "always"), default=None,
-                   help="efficient rule: 'auto' (default) settles points that nothing occluded in their first round (a = 1 after it), "
-                        "'always' adapts every point to the end")
+                   help="efficient rule: 'auto' (default) settles a point (a = 1 from then on) when nothing occluded its first "
+                        "round, when too little of its base is occluded for roulette to pay, or when after 64 candidates its "
+                        "roulette has rejected under 1%% of them; 'always' adapts every point to the end")
     p.add_argument("--seed", type=int, default=0, help="seed of every random number (default 0)")
     p.add_argument("--out", required=True, help="output .npz (written atomically)")
     p.add_argument("--sequence", choices=("halton", "random"), default="halton", help="direction numbers (default halton)")
