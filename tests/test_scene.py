@@ -268,8 +268,12 @@ def test_degenerate_rejected() -> None:
         Scene(v, f)
     with pytest.raises(ValueError, match="degenerate"):
         Scene.from_trimesh(trimesh.Trimesh(v, f, process=False))
-    # One good triangle among degenerate ones is enough.
+    # One good triangle among degenerate ones is enough, wherever it is (the test goes in chunks).
     Scene(v, np.concatenate([f, [[0, 1, 3]]]), threads=1)
+    many = np.tile(f, (3000, 1))  # 9000 degenerate faces: more than two chunks
+    with pytest.raises(ValueError, match="degenerate"):
+        Scene(v, many)
+    Scene(v, np.concatenate([many, [[0, 1, 3]]]), threads=1)
 
 
 def test_nan_vertex_rejected() -> None:

@@ -66,6 +66,16 @@ def offset_origins(positions: torch.Tensor, normals: torch.Tensor, epsilon: floa
     return (p + normals.to(torch.float64) * offset).to(torch.float32)
 
 
+def _some_area(vertices: np.ndarray, faces: np.ndarray, chunk: int = 4096) -> bool:
+    """Whether some triangle of (V, 3) ``vertices`` and (F, 3) ``faces`` has a non-zero area
+    (chunk by chunk: a mesh's first triangles nearly always answer it)."""
+    for start in range(0, len(faces), chunk):
+        tri = vertices[faces[start:start + chunk]]
+        if (np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1) > 0).any():
+            return True
+    return False
+
+
 class Scene:
     """Triangle occluders with optional constant radiance per mesh, queried with Embree.
 
@@ -92,9 +102,7 @@ class Scene:
         from .validation import check_mesh_arrays, check_mesh_radiance, check_threads
 
         vertices, faces = check_mesh_arrays(vertices, faces)
-        tri = vertices[faces]
-        area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-        if not (area2 > 0).any():
+        if not _some_area(vertices, faces):
             raise ValueError("mesh is degenerate: every triangle has zero area")
         self.vertices, self.faces = vertices, faces
         if mesh_ids is None:
