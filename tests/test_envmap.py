@@ -180,6 +180,63 @@ def test_pixel_index_range() -> None:
     assert len(torch.unique(idx)) == H * W
 
 
+def edge_directions(H_: int, W_: int, n: int, seed: int) -> torch.Tensor:
+    """(n, 3) float64 map-frame directions: random ones, and ones on and a few ulps beside every
+    row and column edge, at the poles, on the axes and at the seam (the hard cases of a pixel)."""
+    g = torch.Generator().manual_seed(seed)
+    parts = [torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=torch.float64), dim=1)]
+    theta = torch.arange(H_ + 1, dtype=torch.float64) * (math.pi / H_)
+    phi = torch.arange(W_ + 1, dtype=torch.float64) * (2 * math.pi / W_)
+    for eps in (0.0, 1e-15, -1e-15, 1e-9, -1e-9):
+        t = (theta + eps).clamp(0, math.pi)[:, None]
+        p = (phi + eps)[None, :]
+        parts.append(torch.stack([torch.sin(t) * torch.cos(p), torch.sin(t) * torch.sin(p), torch.cos(t).expand(-1, W_ + 1)], -1).reshape(-1, 3))
+    special = [[0, 0, 1.0], [0, 0, -1.0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [1, -1e-300, 0], [1, -0.0, 0], [-1, -0.0, 0], [1, -1e-17, 0]]
+    parts.append(torch.tensor(special, dtype=torch.float64))
+    return torch.cat(parts)
+
+
+PIXEL_CASES = [((1, 2), False), ((2, 4), False), ((3, 5), False), ((7, 3), True), ((16, 32), True), ((256, 512), False), ((64, 128), True)]
+
+
+@pytest.mark.parametrize("shape,rotated", PIXEL_CASES)
+def test_native_pixels_are_the_references(shape: tuple[int, int], rotated: bool) -> None:
+    """The native engine's ``env_pixel`` (angles guessed, then the edge tests) gives
+    ``EnvironmentMap.pixel_index`` for every direction, on and beside every edge, at the poles
+    and the seam; and every direction lands in a pixel whose edges contain it."""
+    from numba import njit
+
+    from torch_affinity.native import kernels as K
+
+    @njit
+    def native_pixels(d, R, H_, W_, cos_edges, col_cos, col_sin):
+        out = np.empty(d.shape[0], np.int64)
+        for i in range(d.shape[0]):
+            r, c = K.env_pixel(d[i, 0], d[i, 1], d[i, 2], R, H_, W_, cos_edges, col_cos, col_sin)
+            out[i] = r * W_ + c
+        return out
+
+    H_, W_ = shape
+    env = EnvironmentMap(torch.ones(H_, W_, 3), rotation_to_world("y", 37.0) if rotated else None)
+    m = edge_directions(H_, W_, 20000, seed=H_ * W_)
+    wi = m @ env.to_world.T  # world directions whose map-frame directions are m (up to rounding)
+    ref = env.pixel_index(wi)
+    got = native_pixels(wi.numpy(), env.to_world.reshape(-1).numpy().copy(), H_, W_, env.cos_edges.numpy(), env.col_cos.numpy(), env.col_sin.numpy())
+    assert torch.equal(torch.from_numpy(got), ref)
+    assert int(ref.min()) >= 0 and int(ref.max()) < H_ * W_
+    # The pixel contains its direction, to rounding: theta and phi within the pixel's edges.
+    mm = env.to_map(wi)
+    theta = torch.acos(mm[:, 2].clamp(-1, 1))
+    phi = torch.atan2(mm[:, 1], mm[:, 0]) % (2 * math.pi)
+    row, col = (ref // W_).double(), (ref % W_).double()
+    tol = 1e-7
+    assert bool(((theta >= row * math.pi / H_ - tol) & (theta <= (row + 1) * math.pi / H_ + tol)).all())
+    pole = (mm[:, 0] == 0) & (mm[:, 1] == 0)
+    inside = (phi >= col * 2 * math.pi / W_ - tol) & (phi <= (col + 1) * 2 * math.pi / W_ + tol)
+    seam = ((col == W_ - 1) & (phi < tol)) | ((col == 0) & (phi > 2 * math.pi - tol))
+    assert bool((inside | seam | pole).all())
+
+
 # --------------------------------------------------------------------------------------------
 # Orientation
 

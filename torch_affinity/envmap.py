@@ -14,10 +14,23 @@ import os
 import numpy as np
 import torch
 
-from .warp import TWO_PI, direction_to_spherical
+from .warp import TWO_PI
 
 LUMINANCE_WEIGHTS = (0.2126, 0.7152, 0.0722)
 """Rec. 709 luminance of linear RGB."""
+
+
+def row_cos_edges(H: int) -> torch.Tensor:
+    """cos(theta) (H + 1,) float64 of the row edges of an H-row map, exactly 1 and -1 at the poles."""
+    edges = torch.cos(torch.arange(H + 1, dtype=torch.float64) * (math.pi / H))
+    edges[0], edges[-1] = 1.0, -1.0
+    return edges
+
+
+def column_edges(W: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """cos(phi) and sin(phi) (W,) float64 of the first edge of every column of a W-column map."""
+    phi = torch.arange(W, dtype=torch.float64) * (TWO_PI / W)
+    return torch.cos(phi), torch.sin(phi)
 
 
 def luminance(rgb: torch.Tensor) -> torch.Tensor:
@@ -102,6 +115,9 @@ class EnvironmentMap:
             raise ValueError("to_world must be a (3, 3) proper rotation matrix")
         self.to_world = R
         self._flat_rgb = self.radiance.reshape(-1, 3)
+        self.cos_edges = row_cos_edges(self.height)
+        self.col_cos, self.col_sin = column_edges(self.width)
+        self._inner_edges = (-self.cos_edges[1:-1]).contiguous()  # ascending, for searchsorted
 
     @classmethod
     def from_exr(cls, path: str | os.PathLike, up: str = "z", rotate_deg: float = 0.0) -> EnvironmentMap:
@@ -165,11 +181,37 @@ class EnvironmentMap:
         return wi @ self.to_world.to(wi.dtype)
 
     def pixel_index(self, wi: torch.Tensor) -> torch.Tensor:
-        """Flat pixel index ``row * W + col`` (N,) int64 of world directions (N, 3)."""
-        theta, phi = direction_to_spherical(self.to_map(wi))
-        row = (theta * (self.height / math.pi)).long().clamp_(0, self.height - 1)
-        col = (phi * (self.width / TWO_PI)).long().clamp_(0, self.width - 1)
-        return row * self.width + col
+        """Flat pixel index ``row * W + col`` (N,) int64 of world directions (N, 3).
+
+        Decided by the pixels' edges, not by rounding angles: the row is the number of interior
+        row edges with ``cos(theta_k) >= z`` (map frame, float64), and the column the last ``c``
+        whose first edge the direction is at or past (:meth:`_past_edge`); a pole (x = y = 0)
+        is in column 0. The native engine decides it the same way (``kernels.env_pixel``).
+        """
+        m = self.to_map(wi.to(torch.float64))
+        mx, my, mz = m[..., 0], m[..., 1], m[..., 2]
+        row = torch.searchsorted(self._inner_edges, (-mz).contiguous(), right=True)
+        W = self.width
+        phi = torch.atan2(my, mx)
+        phi = torch.where(phi < 0, phi + TWO_PI, phi)
+        col = (phi * (W / TWO_PI)).long().clamp_(0, W - 1)  # a guess within one column
+        upper = (my > 0) | ((my == 0) & (mx > 0))  # theta in [0, pi) of the map frame
+        for _ in range(2):
+            col = torch.where((col > 0) & ~self._past_edge(col, mx, my, upper), col - 1, col)
+        for _ in range(2):
+            col = torch.where((col < W - 1) & self._past_edge(col + 1, mx, my, upper), col + 1, col)
+        col = torch.where((mx == 0) & (my == 0), 0, col)
+        return row * W + col
+
+    def _past_edge(self, k: torch.Tensor, mx: torch.Tensor, my: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
+        """Whether map-frame directions (x, y) are at or past the first edge ``phi_k`` of column
+        ``k`` (int64, 1..W-1 where it matters): the edges up to pi are past for the lower half
+        plane, and within the direction's half plane the sign of ``y cos phi_k - x sin phi_k``
+        (``sin(phi - phi_k)``, the two less than pi apart) decides."""
+        k = k.clamp(0, self.width - 1)
+        first_half = 2 * k <= self.width
+        ahead = my * self.col_cos[k] - mx * self.col_sin[k] >= 0
+        return torch.where(upper, first_half & ahead, first_half | ahead)
 
     def eval(self, wi: torch.Tensor) -> torch.Tensor:
         """Unoccluded radiance (N, 3) float32 arriving from world directions ``wi`` (N, 3)."""

@@ -403,24 +403,24 @@ def run(
     prod = _product_arrays(base.sampler if product else None, normals)
     if product:  # the environment tables are not read: empty
         marginal, conditional, pixel_pdf = (np.zeros(2) for _ in range(3))
-        cos_edges = np.ascontiguousarray(base.sampler.cos_edges.numpy())
         m_guide, c_guide = np.zeros(2, np.int32), np.zeros(2, np.int32)
         shape = np.array([H, W, 1, 1, 0, 0], np.int64)
     elif base.sampler is not None:
         dist = base.sampler.distribution
-        marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf = (
+        marginal, m_guide, conditional, c_guide, pixel_pdf = (
             np.ascontiguousarray(t.numpy())
-            for t in (dist.marginal, dist.marginal_guide, dist.conditional, dist.conditional_guide, base.sampler.cos_edges, base.sampler.pixel_pdf)
+            for t in (dist.marginal, dist.marginal_guide, dist.conditional, dist.conditional_guide, base.sampler.pixel_pdf)
         )
         shape = np.array(dist.shape(), np.int64)
     else:  # the cosine sampler draws no pixel: empty tables, never read
-        marginal, conditional, cos_edges, pixel_pdf = (np.zeros(2) for _ in range(4))
+        marginal, conditional, pixel_pdf = (np.zeros(2) for _ in range(3))
         m_guide, c_guide = np.zeros(2, np.int32), np.zeros(2, np.int32)
         shape = np.array([H, W, 1, 1, 0, 0], np.int64)
+    # The map's row and column edges: where the samplers place directions, and how a direction's
+    # pixel is found (``EnvironmentMap.pixel_index``).
+    cos_edges, col_cos, col_sin = (np.ascontiguousarray(t.numpy()) for t in (env.cos_edges, env.col_cos, env.col_sin))
     R = np.ascontiguousarray(env.to_world.reshape(-1).numpy(), np.float64)
     rgb = np.ascontiguousarray(env._flat_rgb.numpy(), np.float32)
-    col_phi = np.arange(W) * (2.0 * np.pi / W)
-    col_cos, col_sin = np.cos(col_phi), np.sin(col_phi)
     seq_kind = {"halton": K.HALTON, "random": K.RANDOM}[sequence]
     stream = 0 if seq_kind == K.HALTON else 1
 

@@ -111,12 +111,59 @@ def clamp(x, lo, hi):
 
 
 @_inline
-def env_pixel(wx, wy, wz, R, H, W):
-    """``EnvironmentMap.pixel_index`` of one world direction: map frame, angles, (row, col)."""
-    theta, phi = map_angles(wx, wy, wz, R)
-    row = int(theta * (H / math.pi))
-    col = int(phi * (W / TWO_PI))
-    return clamp(row, 0, H - 1), clamp(col, 0, W - 1)
+def guess_acos(x):
+    """acos(x) to about 1e-4 (Abramowitz and Stegun 4.4.45): a starting row, never the answer."""
+    a = abs(x)
+    r = math.sqrt(max(1.0 - a, 0.0)) * (1.5707288 + a * (-0.2121144 + a * (0.0742610 - 0.0187293 * a)))
+    return r if x >= 0 else math.pi - r
+
+
+@_inline
+def guess_azimuth(x, y):
+    """atan2(y, x) mapped to [0, 2 pi), to about 1e-5: a starting column, never the answer."""
+    ax, ay = abs(x), abs(y)
+    big = ax if ax > ay else ay
+    z = (ax if ax < ay else ay) / (big if big > 0 else 1.0)
+    z2 = z * z
+    t = z * (0.99997726 + z2 * (-0.33262347 + z2 * (0.19354346 + z2 * (-0.11643287 + z2 * (0.05265332 - 0.01172120 * z2)))))
+    if ay > ax:
+        t = 0.5 * math.pi - t
+    if x < 0:
+        t = math.pi - t
+    if y < 0:
+        t = TWO_PI - t
+    return t
+
+
+@_inline
+def past_edge(k, mx, my, upper, W, col_cos, col_sin):
+    """``EnvironmentMap._past_edge``: whether (x, y) is at or past the first edge of column k."""
+    first_half = 2 * k <= W
+    ahead = my * col_cos[k] - mx * col_sin[k] >= 0
+    return (first_half and ahead) if upper else (first_half or ahead)
+
+
+@_inline
+def env_pixel(wx, wy, wz, R, H, W, cos_edges, col_cos, col_sin):
+    """``EnvironmentMap.pixel_index`` of one world direction, (row, col): the same edge tests,
+    from a guess of the angles (a few ns instead of libm's acos and atan2, about 45 ns)."""
+    mx = wx * R[0] + wy * R[3] + wz * R[6]
+    my = wx * R[1] + wy * R[4] + wz * R[7]
+    mz = wx * R[2] + wy * R[5] + wz * R[8]
+    row = clamp(int(guess_acos(clamp(mz, -1.0, 1.0)) * (H / math.pi)), 0, H - 1)
+    while row > 0 and not (cos_edges[row] >= mz):
+        row -= 1
+    while row < H - 1 and cos_edges[row + 1] >= mz:
+        row += 1
+    if mx == 0.0 and my == 0.0:
+        return row, 0
+    upper = my > 0.0 or (my == 0.0 and mx > 0.0)
+    col = clamp(int(guess_azimuth(mx, my) * (W / TWO_PI)), 0, W - 1)
+    while col > 0 and not past_edge(col, mx, my, upper, W, col_cos, col_sin):
+        col -= 1
+    while col < W - 1 and past_edge(col + 1, mx, my, upper, W, col_cos, col_sin):
+        col += 1
+    return row, col
 
 
 _R6, _R12, _R20, _R30, _R42, _R56, _R72, _R90 = (1.0 / k for k in (6, 12, 20, 30, 42, 56, 72, 90))
@@ -575,7 +622,7 @@ def draw_round(
                     v0 = (u0 - fraction) / (rest if rest > 1e-300 else 1e-300)
                     v0 = clamp(v0, 0.0, MIX_TOP)
                     x, y, z, lz = sample_cosine(v0, u1, nx, ny, nz)
-                    er, ec = env_pixel(x, y, z, R, H, W)
+                    er, ec = env_pixel(x, y, z, R, H, W, cos_edges, col_cos, col_sin)
                     if ps is not None:
                         pa = product_pdf(b, er * W + ec, ps, cr_cdf, cc_cdf, bin_total, pixel_cell, pixel_ratio)
                     else:
@@ -594,7 +641,7 @@ def draw_round(
             if bw <= 0:
                 continue  # outside the BSDF support (or nothing to sample): counted, not traced
             if er < 0:
-                er, ec = env_pixel(x, y, z, R, H, W)
+                er, ec = env_pixel(x, y, z, R, H, W, cos_edges, col_cos, col_sin)
             pix = er * W + ec
             if skip_dark and rgb[pix, 0] == 0 and rgb[pix, 1] == 0 and rgb[pix, 2] == 0:
                 continue  # value 0 whatever it hits: counted, not traced

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
 
-from ..envmap import EnvironmentMap, luminance
+from ..envmap import EnvironmentMap, luminance, row_cos_edges
 from ..warp import TWO_PI
 from .distribution import Distribution2D
 from .record import DirectionSample
@@ -14,13 +12,6 @@ from .record import DirectionSample
 INSIDE = 1.0 - 2.0**-32
 """Largest offset inside a pixel: a direction at offset 1 would round onto the next pixel's edge.
 Moves at most 2^-32 of a pixel's probability by less than its width: no measurable bias."""
-
-
-def row_cos_edges(H: int) -> torch.Tensor:
-    """cos(theta) (H + 1,) float64 of the row edges of an H-row map, exactly 1 and -1 at the poles."""
-    edges = torch.cos(torch.arange(H + 1, dtype=torch.float64) * (math.pi / H))
-    edges[0], edges[-1] = 1.0, -1.0
-    return edges
 
 
 def pixel_mass(env: EnvironmentMap) -> tuple[torch.Tensor, torch.Tensor]:
