@@ -15,8 +15,9 @@ one run, and read the load average printed with them):
 (c) per candidate, on one thread: the numbers alone; the fused draw pass (numbers, base sample,
     support test, and for the affinity sampler acceptance and roulette; appending kept rays), the update pass
     (moments; the rule's maps and statistics), the trace, each in ns and as a fraction of a
-    traced ray of (a, one thread). "accept + roulette" and "rule update" are the affinity
-    sampler's passes minus the base sampler's per candidate;
+    traced ray of (a, one thread), for the environment sampler, the affinity sampler's two rules
+    over it, MIS (environment and cosine, 50/50) and the efficient rule over MIS. "accept +
+    roulette" and "rule update" are the affinity sampler's passes minus its base's per candidate;
 (d) thread scaling 1 -> 2 of the environment and affinity gathers, and the torch engine's time
     on the same work;
 (e) a new process: import, first gather (loads the compiled engine from Numba's cache, or
@@ -133,6 +134,8 @@ def measure(points_per_side: int, rays: int, affinity_rays: int, repeat: int) ->
     env = ta.EnvironmentSampler(built.env)
     affinity = ta.AffinitySampler(env)
     paper = ta.AffinitySampler(env, rule="paper")
+    mis = ta.MixtureSampler(env, ta.CosineSampler(built.env), 0.5)
+    affinity_mis = ta.AffinitySampler(mis)
     P = len(pos)
     ta.gather_irradiance(scene, pos, nrm, affinity, 16)  # loads (or compiles) the native engine
     o, d = traced_rays(scene, pos, nrm, env, rays)
@@ -150,6 +153,8 @@ def measure(points_per_side: int, rays: int, affinity_rays: int, repeat: int) ->
         "parts_env": lambda: parts(scene, pos, nrm, env, affinity_rays, 1),
         "parts_efficient": lambda: parts(scene, pos, nrm, affinity, affinity_rays, 1),
         "parts_paper": lambda: parts(scene, pos, nrm, paper, affinity_rays, 1),
+        "parts_mis": lambda: parts(scene, pos, nrm, mis, affinity_rays, 1),
+        "parts_affinity_mis": lambda: parts(scene, pos, nrm, affinity_mis, affinity_rays, 1),
     }
     best: dict = {}
     last: dict = {}
@@ -167,9 +172,13 @@ def measure(points_per_side: int, rays: int, affinity_rays: int, repeat: int) ->
     n_rays = len(o)
     ray_one = best["embree_one"] / n_rays
     candidates = P * affinity_rays
-    per = {k: {part: s / candidates * 1e9 for part, s in best[k].items()} for k in ("parts_env", "parts_efficient", "parts_paper")}
+    labels = (
+        ("environment", "parts_env"), ("efficient", "parts_efficient"), ("paper", "parts_paper"),
+        ("mis", "parts_mis"), ("efficient(mis)", "parts_affinity_mis"),
+    )
+    per = {k: {part: s / candidates * 1e9 for part, s in best[k].items()} for _, k in labels}
     table = {}
-    for label, key in (("environment", "parts_env"), ("efficient", "parts_efficient"), ("paper", "parts_paper")):
+    for label, key in labels:
         p = per[key]
         table[label] = {
             "draw_ns": p["draw"],
@@ -178,9 +187,9 @@ def measure(points_per_side: int, rays: int, affinity_rays: int, repeat: int) ->
             "candidate_ns": p["draw"] + p["update"],
             "candidate_over_ray": (p["draw"] + p["update"]) / (ray_one * 1e9),
         }
-    for label in ("efficient", "paper"):
-        table[label]["accept_roulette_ns"] = table[label]["draw_ns"] - table["environment"]["draw_ns"]
-        table[label]["rule_update_ns"] = table[label]["update_ns"] - table["environment"]["update_ns"]
+    for label, base in (("efficient", "environment"), ("paper", "environment"), ("efficient(mis)", "mis")):
+        table[label]["accept_roulette_ns"] = table[label]["draw_ns"] - table[base]["draw_ns"]
+        table[label]["rule_update_ns"] = table[label]["update_ns"] - table[base]["update_ns"]
     return {
         "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
         "load_average": os.getloadavg(),
@@ -222,11 +231,11 @@ def print_report(r: dict) -> None:
         print(f"{name:44s} {rate / 1e6:9.2f} {rate / r['embree_pool_rays_per_s']:8.1%}")
     print(f"\n(c) ns per candidate, one thread (a traced ray: {r['ray_ns_one_thread']:.1f} ns); "
           f"of the draw, the numbers (2 Halton dimensions and the roulette's hash): {r['numbers_ns']:.1f} ns")
-    print(f"{'sampler':12s} {'draw':>7s} {'update':>7s} {'accept+roulette':>16s} {'rule update':>12s} {'candidate':>10s} {'/ ray':>6s} {'trace':>7s}")
+    print(f"{'sampler':14s} {'draw':>7s} {'update':>7s} {'accept+roulette':>16s} {'rule update':>12s} {'candidate':>10s} {'/ ray':>6s} {'trace':>7s}")
     for label, v in r["parts"].items():
         ar = f"{v['accept_roulette_ns']:16.1f}" if "accept_roulette_ns" in v else f"{'':16s}"
         ru = f"{v['rule_update_ns']:12.1f}" if "rule_update_ns" in v else f"{'':12s}"
-        print(f"{label:12s} {v['draw_ns']:7.1f} {v['update_ns']:7.1f} {ar} {ru} {v['candidate_ns']:10.1f} "
+        print(f"{label:14s} {v['draw_ns']:7.1f} {v['update_ns']:7.1f} {ar} {ru} {v['candidate_ns']:10.1f} "
               f"{v['candidate_over_ray']:6.2f} {v['trace_ns_per_candidate']:7.1f}")
     a = r["affinity_seconds"]
     print(f"\n(d) affinity gather: 1 thread {a['threads_1']:.3f} s, 2 threads {a['threads_2']:.3f} s (scaling {r['thread_scaling']:.2f}x; "
