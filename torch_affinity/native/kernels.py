@@ -111,6 +111,12 @@ def clamp(x, lo, hi):
 
 
 @_inline
+def to_map(x, y, z, R):
+    """``EnvironmentMap.to_map`` of one world direction: its map-frame (x, y, z)."""
+    return x * R[0] + y * R[3] + z * R[6], x * R[1] + y * R[4] + z * R[7], x * R[2] + y * R[5] + z * R[8]
+
+
+@_inline
 def guess_acos(x):
     """acos(x) to about 1e-4 (Abramowitz and Stegun 4.4.45): a starting row, never the answer."""
     a = abs(x)
@@ -147,9 +153,7 @@ def past_edge(k, mx, my, upper, W, col_cos, col_sin):
 def env_pixel(wx, wy, wz, R, H, W, cos_edges, col_cos, col_sin):
     """``EnvironmentMap.pixel_index`` of one world direction, (row, col): the same edge tests,
     from a guess of the angles (a few ns instead of libm's acos and atan2, about 45 ns)."""
-    mx = wx * R[0] + wy * R[3] + wz * R[6]
-    my = wx * R[1] + wy * R[4] + wz * R[7]
-    mz = wx * R[2] + wy * R[5] + wz * R[8]
+    mx, my, mz = to_map(wx, wy, wz, R)
     row = clamp(int(guess_acos(clamp(mz, -1.0, 1.0)) * (H / math.pi)), 0, H - 1)
     while row > 0 and not (cos_edges[row] >= mz):
         row -= 1
@@ -321,9 +325,7 @@ def halton(c, dim, table):
 def map_angles(x, y, z, R):
     """theta and phi of a world direction in the environment map's frame
     (``warp.direction_to_spherical(env.to_map(wi))``)."""
-    mx = x * R[0] + y * R[3] + z * R[6]
-    my = x * R[1] + y * R[4] + z * R[7]
-    mz = x * R[2] + y * R[5] + z * R[8]
+    mx, my, mz = to_map(x, y, z, R)
     theta = math.acos(clamp(mz, -1.0, 1.0))
     phi = math.atan2(my, mx)
     if phi < 0:
