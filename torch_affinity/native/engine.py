@@ -235,7 +235,7 @@ class _Workspace:
         self.current = np.zeros(group, np.float64)
         # Epoch 0 in every record: empty, since a slot's epoch is bumped to 1 or more before use
         # (and the pages of np.zeros stay untouched until a record is written).
-        self.cells = np.zeros((group * pixels, 4), np.float64)
+        self.cells = np.zeros((group * pixels, 5), np.float64)
         self.stats = np.zeros((group, K.STATS), np.float64)
         self.ray_slot = np.empty(rays, np.int64)
         self.ray_o = np.empty((rays, 3), np.float32)
@@ -260,7 +260,7 @@ class _Workspace:
         self.check = np.zeros(group, np.int64)
         groups = -(-group // share) if share else 1
         self.gcurrent = np.zeros(groups, np.float64)
-        self.gcells = np.zeros((groups * pixels if share else 1, 3), np.float64)
+        self.gcells = np.zeros((groups * pixels if share else 1, 4), np.float64)
         self.gtot = np.zeros((groups, 2), np.float64)
 
 

@@ -36,6 +36,8 @@ MIX_TOP = 1.0 - 2.0**-53
 MIN_AFFINITY = 1e-6
 ALL_OF = 1.0 - 1e-9
 SHARE_KAPPA = 1.0
+DARK_ACCEPTANCE = 0.02
+LIT_REACH = 2
 BRIGHT_CELL = 1.5
 MIN_VISIBLE = 1e-3
 LUM_R, LUM_G, LUM_B = 0.2126, 0.7152, 0.0722
@@ -402,12 +404,36 @@ def group_factor(gcells, qg, epoch, vbar, lam):
 
 
 @_inline
-def add_to_group(gcells, gtot, gcurrent, sg, qg, v, w):
-    """Add a ray's visibility ``v`` with weight ``w`` to record ``qg`` of group ``sg``'s map and to its totals."""
+def open_group_record(gcells, gcurrent, sg, qg):
+    """Clear record ``qg`` of group ``sg``'s map if it is from an earlier gather (epoch)."""
     if gcells[qg, 0] != gcurrent[sg]:
         gcells[qg, 1] = 0.0
         gcells[qg, 2] = 0.0
+        gcells[qg, 3] = 0.0
         gcells[qg, 0] = gcurrent[sg]
+
+
+@_inline
+def mark_lit(gcells, gcurrent, sg, base, local, h):
+    """``EfficiencyRule._mark_lit`` of one ray: flag the cells within ``LIT_REACH`` of cell
+    ``local`` in group ``sg``'s map (records from ``base``); rows stop at the poles, columns wrap."""
+    row = local // (2 * h)
+    col = local - row * (2 * h)
+    for dr in range(-LIT_REACH, LIT_REACH + 1):
+        rr = row + dr
+        if rr < 0 or rr >= h:
+            continue
+        for dc in range(-LIT_REACH, LIT_REACH + 1):
+            cc = (col + dc) % (2 * h)
+            qg = base + rr * (2 * h) + cc
+            open_group_record(gcells, gcurrent, sg, qg)
+            gcells[qg, 3] = 1.0
+
+
+@_inline
+def add_to_group(gcells, gtot, gcurrent, sg, qg, v, w):
+    """Add a ray's visibility ``v`` with weight ``w`` to record ``qg`` of group ``sg``'s map and to its totals."""
+    open_group_record(gcells, gcurrent, sg, qg)
     gcells[qg, 1] += v * w
     gcells[qg, 2] += w
     gtot[sg, 0] += v * w
@@ -483,9 +509,9 @@ def draw_round(
             sizes of the coarse-row, coarse-column, fine-row and fine-column tables; point_bin:
             (P,) int64 every point's normal bin).
         rule_kind: the acceptance rule; current: (G,) float64 epoch of each slot's map;
-            cells: (G * pixels, 4) float64 map records (epoch, then the channels: ``sum r w``,
-            ``sum w``, and the efficient rule's ``sum u_pred^2 w``), one cache line each; a
-            record whose epoch is not its slot's is empty; stats: (G, STATS) float64 per-slot
+            cells: (G * pixels, 5) float64 map records (epoch, then the channels: ``sum r w``,
+            ``sum w``, and the efficient rule's ``sum u_pred^2 w`` and, with sharing, 1 where a
+            ray of the point came back black); a record whose epoch is not its slot's is empty; stats: (G, STATS) float64 per-slot
             sums of the efficient rule (candidates, u / a, u^2 / a, u_pred^2 / a, 1 / a), then its
             count of dimmed rays, whether it is settled, the sum v / a of its rays' visibility, and
             the sum 1 - a of its candidates' rejection chances (``samplers.affinity.EfficiencyRule``);
@@ -502,8 +528,9 @@ def draw_round(
             (``samplers.affinity.EfficiencyRule``), all None without it (Numba then compiles a
             version without its branches): points per share group S, (P,)
             float64 every point's weight lambda of its group's evidence, the groups' maps
-            ((G / S) * pixels, 3) float64 records (epoch, ``sum v / a``, ``sum 1 / a`` of the
-            visibility v of their points' rays), (G / S, 2) float64 the groups' totals of the
+            ((G / S) * pixels, 4) float64 records (epoch, ``sum v / a``, ``sum 1 / a`` of the
+            visibility v of their points' rays, 1 within ``LIT_REACH`` cells of a ray that
+            returned light), (G / S, 2) float64 the groups' totals of the
             same, (G / S,) float64 epochs.
         ray_*: output buffers of at least (active slots) x K rays (slot, origin, float32
             direction, environment pixel row and column, weight ``bw / a``, base weight ``bw``,
@@ -572,8 +599,8 @@ def draw_round(
             if gcells is not None:
                 if lam > 0:
                     f_min = SHARE_KAPPA / (lam * gtot[sg, 1] + SHARE_KAPPA) * (1.0 - 1e-9)
-            if scale > 0 and scale * math.sqrt(f_min * prior_m2 * prior) / (total_w + prior) >= 1.0:
-                scale = 0.0
+            if scale > 0 and gcells is None and scale * math.sqrt(f_min * prior_m2 * prior) / (total_w + prior) >= 1.0:
+                scale = 0.0  # (with sharing a black cell may still be rejected)
             if stats[g, SETTLED] > 0:  # settled: it no longer adapts (a = 1)
                 scale = 0.0
         if budget == CANDIDATES:
@@ -656,10 +683,14 @@ def draw_round(
                 if scale > 0:
                     q = map_record(g, 0, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
                     pm2 = prior_m2
+                    qg = sg * pixels_per_slot + q - g * pixels_per_slot
                     if gcells is not None:
                         if lam > 0:
-                            pm2 = prior_m2 * group_factor(gcells, sg * pixels_per_slot + q - g * pixels_per_slot, gcurrent[sg], vbar, lam)
+                            pm2 = prior_m2 * group_factor(gcells, qg, gcurrent[sg], vbar, lam)
                     a = efficient_acceptance(cells, q, current[g], scale, pm2, inv_pred, total_w, visible, prior, floor_)
+                    if gcells is not None and a > DARK_ACCEPTANCE and cells[q, 0] == current[g] and cells[q, 4] > 0:
+                        if not (gcells[qg, 0] == gcurrent[sg] and gcells[qg, 3] > 0):
+                            a = DARK_ACCEPTANCE  # black here, and no light of the group near
             elif rule_kind == PAPER:
                 for level in range(levels):
                     q = map_record(g, level, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
@@ -820,6 +851,8 @@ def update_round(
             if gcells is not None:  # the ray's visibility, into its group's map
                 sg = g // share
                 add_to_group(gcells, gtot, gcurrent, sg, sg * pixels_per_slot + q - g * pixels_per_slot, v, inv_a)
+                if got > 0:
+                    mark_lit(gcells, gcurrent, sg, sg * pixels_per_slot, q - g * pixels_per_slot, heights[0])
             if pilot:  # a pilot ray teaches the group only
                 continue
             stats[g, VISIBLE] += (v if want > 0 else 1.0) * inv_a  # nothing predicted: nothing occluded
@@ -832,7 +865,10 @@ def update_round(
                 cells[q, 1] = 0.0
                 cells[q, 2] = 0.0
                 cells[q, 3] = 0.0
+                cells[q, 4] = 0.0
                 cells[q, 0] = current[g]
+            if gcells is not None and got <= 0 and want > 0:
+                cells[q, 4] = 1.0  # the point's own ray came back black here
             uu = u * u
             cells[q, 1] += uu * inv_a
             cells[q, 2] += inv_a

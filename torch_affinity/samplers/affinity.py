@@ -203,6 +203,14 @@ SHARE_PILOT_SEED = 0x27D4EB2F
 SHARE_KAPPA = 1.0
 """Pseudo-rays of the group's mean visibility in every cell of its map (shrinks rho to 1)."""
 
+DARK_ACCEPTANCE = 0.02
+"""Acceptance at most of a cell in which a point's own ray came back black while no ray of its
+group returned light within :data:`LIT_REACH` cells of it (``share="group"`` or ``"pilot"``)."""
+
+LIT_REACH = 2
+"""Cells (rows and columns, columns wrapping around) around a cell in which a group ray returned
+light that keep the rule's own acceptance, black rays of the point there notwithstanding."""
+
 
 def group_factor(sum_vw: torch.Tensor, sum_w: torch.Tensor, vbar: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
     """The factor of a point's prior second moment in a cell from its group's rays: the cell's
@@ -255,6 +263,9 @@ class EfficiencyRule:
             groups = -(-n_slots // self.share)
             self.group_map = cleared_map(self.group_map, groups, self.height, 1, 0.0, 0.0, env=self.env, equal_area=self.equal_area)
             self.group_total = torch.zeros(groups, 2, dtype=torch.float64)
+            pps = self.map.pixels_per_slot
+            self.black = torch.zeros(n_slots * pps, dtype=torch.bool)  # cells where the point's own ray came back black
+            self.lit_near = torch.zeros(groups * pps, dtype=torch.bool)  # cells within LIT_REACH of a group ray that returned light
 
     def observe_pilot(self, slots: torch.Tensor, pixels: torch.Tensor, returned: torch.Tensor, predicted: torch.Tensor) -> None:
         """Add the visibility of pilot rays (a = 1) of points ``slots`` (N,) in cells ``pixels``
@@ -262,6 +273,24 @@ class EfficiencyRule:
         if slots.numel():
             v = luminance_ratio(returned, predicted).clamp(max=1.0)
             self._add_to_groups(slots, pixels[0], v, torch.ones_like(v))
+            lit = luminance(returned.to(torch.float64)) > 0
+            self._mark_lit(slots[lit], pixels[0, lit])
+
+    def _mark_lit(self, slots: torch.Tensor, pix: torch.Tensor) -> None:
+        """Mark the cells within :data:`LIT_REACH` of cells ``pix`` (N,) of ``slots`` (N,) (rays
+        that returned light) in their groups' maps; rows stop at the poles, columns wrap."""
+        if not slots.numel():
+            return
+        groups, gpix = self._group_pixels(slots, pix)
+        h, pps = self.height, self.map.pixels_per_slot
+        local = gpix - groups * pps
+        row, col = local // (2 * h), local % (2 * h)
+        reach = torch.arange(-LIT_REACH, LIT_REACH + 1)
+        rows = row[:, None, None] + reach[None, :, None]
+        cols = (col[:, None, None] + reach[None, None, :]) % (2 * h)
+        inside = ((rows >= 0) & (rows < h)).expand(-1, -1, len(reach))
+        near = groups[:, None, None] * pps + rows * (2 * h) + cols
+        self.lit_near[near[inside]] = True
 
     def _add_to_groups(self, slots: torch.Tensor, pix: torch.Tensor, v: torch.Tensor, w: torch.Tensor) -> None:
         groups, gpix = self._group_pixels(slots, pix)
@@ -293,11 +322,15 @@ class EfficiencyRule:
         prior_m2 = (self.prior * m2)[slots]
         if self.share:
             prior_m2 = prior_m2 * self._group_factor(slots, pixels[0])
-        return _efficient_acceptance(
+        a = _efficient_acceptance(
             pixels[0], slots, m.epoch, m.current, m.sum_rw, m.sum_w,
             prior_m2, scale, m.extra[0], 1.0 / predicted, self.inv_a,
             (self.m2_sum / predicted).clamp(MIN_VISIBLE, 1.0), self.floor, self.prior,
         )
+        if self.share:  # black here, and no light of the group near: at most DARK_ACCEPTANCE
+            black = self.black[pixels[0]] & ~self.lit_near[self._group_pixels(slots, pixels[0])[1]] & (scale[slots] > 0)
+            a = torch.where(black, a.clamp(max=DARK_ACCEPTANCE), a)
+        return a
 
     def _group_pixels(self, slots: torch.Tensor, pix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Groups (N,) and their maps' cells (N,) of candidates in cells ``pix`` (N,) of ``slots`` (N,)."""
@@ -330,7 +363,10 @@ class EfficiencyRule:
         self.visible.index_add_(0, slots, torch.where(want > 0, v, 1.0) * w)  # nothing predicted: nothing occluded
         self.map.update(slots, None, u * u, w, feedback.pixels[:, learning], extra=(u_pred * u_pred * w)[None])
         if self.share and slots.numel():
-            self._add_to_groups(slots, feedback.pixels[0, learning], v, w)
+            pix = feedback.pixels[0, learning]
+            self._add_to_groups(slots, pix, v, w)
+            self.black[pix[(got <= 0) & (want > 0)]] = True
+            self._mark_lit(slots[got > 0], pix[got > 0])
         self.e_sum.index_add_(0, slots, u / a)
         self.m2_sum.index_add_(0, slots, u * u / a)
         self.m2_predicted.index_add_(0, slots, u_pred * u_pred / a)
