@@ -451,7 +451,9 @@ class AffinitySampler:
             ``share_size``; the acceptance of a point in a round also uses its group's rays of the
             earlier rounds (their visibility per map cell), weighted by the point's similarity to
             the group (:func:`~torch_affinity.spatial.share_weights`) and handed over to the point's
-            own rays as they accumulate. Still unbiased (earlier rounds only). ``"pilot"``: the
+            own rays as they accumulate; a cell where the point's own ray came back black, with no
+            ray of the group that returned light within :data:`LIT_REACH` cells, is accepted at
+            most at :data:`DARK_ACCEPTANCE`. Still unbiased (earlier rounds only). ``"pilot"``: the
             same, with the group maps first filled by a pilot: ``pilot_candidates`` candidates a
             point from an independent stream, traced before the rounds and not counted in the
             estimate (so unbiased too), whose time counts in the gather's. ``"efficient"`` only.
