@@ -322,12 +322,12 @@ def test_kernel_constants_are_the_references() -> None:
     from torch_affinity.affinity_map import MIN_AFFINITY
     from torch_affinity.envmap import LUMINANCE_WEIGHTS
     from torch_affinity.native import kernels
-    from torch_affinity.samplers.affinity import ALL_OF, BRIGHT_CELL, DARK_ACCEPTANCE, LIT_REACH, MIN_VISIBLE, SHARE_KAPPA
+    from torch_affinity.samplers.affinity import ALL_OF, BRIGHT_CELL, DARK_ACCEPTANCE, GROUP_DARK_ACCEPTANCE, LIT_REACH, MIN_VISIBLE, SHARE_KAPPA
     from torch_affinity.samplers.environment import INSIDE
     from torch_affinity.warp import TWO_PI
 
     assert (kernels.MIN_AFFINITY, kernels.INSIDE, kernels.TWO_PI) == (MIN_AFFINITY, INSIDE, TWO_PI)
     assert (kernels.ALL_OF, kernels.BRIGHT_CELL, kernels.MIN_VISIBLE, kernels.SHARE_KAPPA) == (ALL_OF, BRIGHT_CELL, MIN_VISIBLE, SHARE_KAPPA)
-    assert (kernels.DARK_ACCEPTANCE, kernels.LIT_REACH) == (DARK_ACCEPTANCE, LIT_REACH)
+    assert (kernels.DARK_ACCEPTANCE, kernels.GROUP_DARK_ACCEPTANCE, kernels.LIT_REACH) == (DARK_ACCEPTANCE, GROUP_DARK_ACCEPTANCE, LIT_REACH)
     assert (kernels.LUM_R, kernels.LUM_G, kernels.LUM_B) == LUMINANCE_WEIGHTS
     assert kernels.MIX_TOP == 1.0 - 2.0**-53  # samplers.mixture._split's clamp

@@ -221,10 +221,11 @@ def test_two_window_room_lamp_and_windows() -> None:
 
 
 def test_black_cells_without_light_near_are_rejected() -> None:
-    """A cell where the point's own ray came back black is accepted at DARK_ACCEPTANCE unless a ray
-    of its group returned light within LIT_REACH cells (rows stop at the poles, columns wrap);
-    everywhere else the rule's own acceptance (at least its floor) holds."""
-    from torch_affinity.samplers.affinity import DARK_ACCEPTANCE, LIT_REACH
+    """A cell where the point's own ray came back black is accepted at most at DARK_ACCEPTANCE, and
+    one where only another point of its group saw black at most at GROUP_DARK_ACCEPTANCE, unless a
+    ray of the group returned light within LIT_REACH cells (rows stop at the poles, columns wrap);
+    everywhere else the rule's own acceptance holds."""
+    from torch_affinity.samplers.affinity import DARK_ACCEPTANCE, GROUP_DARK_ACCEPTANCE, LIT_REACH
     from torch_affinity.samplers.base import Feedback
 
     assert LIT_REACH == 2  # the cells below are placed for a reach of 2
@@ -234,7 +235,7 @@ def test_black_cells_without_light_near_are_rejected() -> None:
     rule.set_share_weights(torch.ones(4))
     pps, cols = rule.map.pixels_per_slot, 8
     cell = lambda slot, row, col: slot * pps + row * cols + col  # noqa: E731
-    black = [(0, 2, 0), (0, 1, 4), (0, 3, 3), (1, 0, 2), (2, 2, 0)]
+    black = [(0, 2, 0), (0, 1, 4), (0, 3, 3), (1, 0, 2), (2, 2, 0), (1, 3, 6)]
     lit = [(1, 2, 6), (1, 0, 4), (3, 3, 3)]  # slot 1 lights (2, 6..7, 0..1) and rows 0-2 around column 4
     rays = black + lit
     slots = torch.tensor([r[0] for r in rays])
@@ -244,15 +245,19 @@ def test_black_cells_without_light_near_are_rejected() -> None:
     u = L[:, 0].to(torch.float64)
     rule.observe(Feedback(slots, pixels, torch.ones(len(rays), dtype=torch.float64), L, Le, u, torch.ones(len(rays), dtype=torch.float64)))
     rule.count(torch.arange(4), torch.full((4,), 16), torch.zeros(4, dtype=torch.float64))
-    ask = [(0, 2, 0), (0, 1, 4), (0, 3, 3), (1, 0, 2), (2, 2, 0), (0, 1, 1), (3, 2, 0)]
-    a = rule.accept(torch.tensor([q[0] for q in ask]), torch.tensor([[cell(*q) for q in ask]]))
-    # (0, 2, 0): black, lit 2 columns away across the seam; (0, 1, 4) lit 1 row away; (0, 3, 3)
+    # (0, 2, 0): black, lit 2 columns away across the seam; (0, 1, 4): lit 1 row away; (0, 3, 3):
     # black, the light 3 rows or 3 columns away; (1, 0, 2): its own group's light 2 columns away;
-    # (2, 2, 0): black in the other group, where slot 1's light does not count; (0, 1, 1) and
-    # (3, 2, 0): never black.
-    expect_dark = [False, False, True, False, True, False, False]
-    for (slot, row, col), acc, dark in zip(ask, a.tolist(), expect_dark):
-        if dark:
-            assert acc == DARK_ACCEPTANCE, (slot, row, col, acc)
-        else:
-            assert acc >= rule.floor, (slot, row, col, acc)
+    # (2, 2, 0): black in the other group, where slot 1's light does not count; (0, 1, 1): never
+    # black; (3, 2, 0): black for slot 2 of its group, not for itself; (1, 3, 6) and (0, 3, 6):
+    # black for slot 1 (so for its group), lit 1 row away at (2, 6).
+    ask = [(0, 2, 0), (0, 1, 4), (0, 3, 3), (1, 0, 2), (2, 2, 0), (0, 1, 1), (3, 2, 0), (1, 3, 6), (0, 3, 6)]
+    kinds = ["rule", "rule", "own", "rule", "own", "rule", "group", "rule", "rule"]
+    ask_slots, ask_cells = torch.tensor([q[0] for q in ask]), torch.tensor([[cell(*q) for q in ask]])
+    a = rule.accept(ask_slots, ask_cells)
+    rule.black.zero_()
+    rule.group_black.zero_()
+    plain = rule.accept(ask_slots, ask_cells)  # the rule's own acceptance
+    assert bool((plain > GROUP_DARK_ACCEPTANCE).all())  # so that every cap below shows
+    caps = {"rule": 1.0, "own": DARK_ACCEPTANCE, "group": GROUP_DARK_ACCEPTANCE}
+    for q, kind, got, own in zip(ask, kinds, a.tolist(), plain.tolist()):
+        assert got == min(own, caps[kind]), (q, kind, got, own)

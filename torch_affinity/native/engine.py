@@ -260,7 +260,7 @@ class _Workspace:
         self.check = np.zeros(group, np.int64)
         groups = -(-group // share) if share else 1
         self.gcurrent = np.zeros(groups, np.float64)
-        self.gcells = np.zeros((groups * pixels if share else 1, 4), np.float64)
+        self.gcells = np.zeros((groups * pixels if share else 1, 5), np.float64)
         self.gtot = np.zeros((groups, 2), np.float64)
 
 

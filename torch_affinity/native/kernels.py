@@ -37,6 +37,7 @@ MIN_AFFINITY = 1e-6
 ALL_OF = 1.0 - 1e-9
 SHARE_KAPPA = 1.0
 DARK_ACCEPTANCE = 0.02
+GROUP_DARK_ACCEPTANCE = 0.5
 LIT_REACH = 2
 BRIGHT_CELL = 1.5
 MIN_VISIBLE = 1e-3
@@ -410,6 +411,7 @@ def open_group_record(gcells, gcurrent, sg, qg):
         gcells[qg, 1] = 0.0
         gcells[qg, 2] = 0.0
         gcells[qg, 3] = 0.0
+        gcells[qg, 4] = 0.0
         gcells[qg, 0] = gcurrent[sg]
 
 
@@ -528,9 +530,9 @@ def draw_round(
             (``samplers.affinity.EfficiencyRule``), all None without it (Numba then compiles a
             version without its branches): points per share group S, (P,)
             float64 every point's weight lambda of its group's evidence, the groups' maps
-            ((G / S) * pixels, 4) float64 records (epoch, ``sum v / a``, ``sum 1 / a`` of the
+            ((G / S) * pixels, 5) float64 records (epoch, ``sum v / a``, ``sum 1 / a`` of the
             visibility v of their points' rays, 1 within ``LIT_REACH`` cells of a ray that
-            returned light), (G / S, 2) float64 the groups' totals of the
+            returned light, 1 where a ray came back black), (G / S, 2) float64 the groups' totals of the
             same, (G / S,) float64 epochs.
         ray_*: output buffers of at least (active slots) x K rays (slot, origin, float32
             direction, environment pixel row and column, weight ``bw / a``, base weight ``bw``,
@@ -688,9 +690,12 @@ def draw_round(
                         if lam > 0:
                             pm2 = prior_m2 * group_factor(gcells, qg, gcurrent[sg], vbar, lam)
                     a = efficient_acceptance(cells, q, current[g], scale, pm2, inv_pred, total_w, visible, prior, floor_)
-                    if gcells is not None and a > DARK_ACCEPTANCE and cells[q, 0] == current[g] and cells[q, 4] > 0:
-                        if not (gcells[qg, 0] == gcurrent[sg] and gcells[qg, 3] > 0):
-                            a = DARK_ACCEPTANCE  # black here, and no light of the group near
+                    if gcells is not None and gcells[qg, 0] == gcurrent[sg] and gcells[qg, 4] > 0 and not gcells[qg, 3] > 0:
+                        # Black for the group here, and no light of the group near.
+                        if cells[q, 0] == current[g] and cells[q, 4] > 0:
+                            a = min(a, DARK_ACCEPTANCE)  # black for the point itself
+                        else:
+                            a = min(a, GROUP_DARK_ACCEPTANCE)
             elif rule_kind == PAPER:
                 for level in range(levels):
                     q = map_record(g, level, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
@@ -853,6 +858,8 @@ def update_round(
                 add_to_group(gcells, gtot, gcurrent, sg, sg * pixels_per_slot + q - g * pixels_per_slot, v, inv_a)
                 if got > 0:
                     mark_lit(gcells, gcurrent, sg, sg * pixels_per_slot, q - g * pixels_per_slot, heights[0])
+                elif want > 0:
+                    gcells[sg * pixels_per_slot + q - g * pixels_per_slot, 4] = 1.0  # a ray of the group came back black here
             if pilot:  # a pilot ray teaches the group only
                 continue
             stats[g, VISIBLE] += (v if want > 0 else 1.0) * inv_a  # nothing predicted: nothing occluded

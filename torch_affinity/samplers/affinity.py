@@ -207,6 +207,11 @@ DARK_ACCEPTANCE = 0.02
 """Acceptance at most of a cell in which a point's own ray came back black while no ray of its
 group returned light within :data:`LIT_REACH` cells of it (``share="group"`` or ``"pilot"``)."""
 
+GROUP_DARK_ACCEPTANCE = 0.5
+"""Acceptance at most of a cell in which a ray of another point of the group (and none of the
+point's own) came back black while no ray of the group returned light within :data:`LIT_REACH`
+cells of it: a neighbour's wall may be the point's window, so it is rejected mildly."""
+
 LIT_REACH = 2
 """Cells (rows and columns, columns wrapping around) around a cell in which a group ray returned
 light that keep the rule's own acceptance, black rays of the point there notwithstanding."""
@@ -266,6 +271,7 @@ class EfficiencyRule:
             pps = self.map.pixels_per_slot
             self.black = torch.zeros(n_slots * pps, dtype=torch.bool)  # cells where the point's own ray came back black
             self.lit_near = torch.zeros(groups * pps, dtype=torch.bool)  # cells within LIT_REACH of a group ray that returned light
+            self.group_black = torch.zeros(groups * pps, dtype=torch.bool)  # cells where a ray of the group came back black
 
     def observe_pilot(self, slots: torch.Tensor, pixels: torch.Tensor, returned: torch.Tensor, predicted: torch.Tensor) -> None:
         """Add the visibility of pilot rays (a = 1) of points ``slots`` (N,) in cells ``pixels``
@@ -273,8 +279,10 @@ class EfficiencyRule:
         if slots.numel():
             v = luminance_ratio(returned, predicted).clamp(max=1.0)
             self._add_to_groups(slots, pixels[0], v, torch.ones_like(v))
-            lit = luminance(returned.to(torch.float64)) > 0
-            self._mark_lit(slots[lit], pixels[0, lit])
+            got, want = luminance(returned.to(torch.float64)), luminance(predicted.to(torch.float64))
+            self._mark_lit(slots[got > 0], pixels[0, got > 0])
+            black = (got <= 0) & (want > 0)
+            self.group_black[self._group_pixels(slots[black], pixels[0, black])[1]] = True
 
     def _mark_lit(self, slots: torch.Tensor, pix: torch.Tensor) -> None:
         """Mark the cells within :data:`LIT_REACH` of cells ``pix`` (N,) of ``slots`` (N,) (rays
@@ -328,8 +336,10 @@ class EfficiencyRule:
             (self.m2_sum / predicted).clamp(MIN_VISIBLE, 1.0), self.floor, self.prior,
         )
         if self.share:  # black here, and no light of the group near: at most DARK_ACCEPTANCE
-            black = self.black[pixels[0]] & ~self.lit_near[self._group_pixels(slots, pixels[0])[1]] & (scale[slots] > 0)
-            a = torch.where(black, a.clamp(max=DARK_ACCEPTANCE), a)
+            gpix = self._group_pixels(slots, pixels[0])[1]
+            unlit = ~self.lit_near[gpix] & (scale[slots] > 0)
+            a = torch.where(unlit & self.group_black[gpix], a.clamp(max=GROUP_DARK_ACCEPTANCE), a)
+            a = torch.where(unlit & self.black[pixels[0]], a.clamp(max=DARK_ACCEPTANCE), a)
         return a
 
     def _group_pixels(self, slots: torch.Tensor, pix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -365,7 +375,9 @@ class EfficiencyRule:
         if self.share and slots.numel():
             pix = feedback.pixels[0, learning]
             self._add_to_groups(slots, pix, v, w)
-            self.black[pix[(got <= 0) & (want > 0)]] = True
+            black = (got <= 0) & (want > 0)
+            self.black[pix[black]] = True
+            self.group_black[self._group_pixels(slots[black], pix[black])[1]] = True
             self._mark_lit(slots[got > 0], pix[got > 0])
         self.e_sum.index_add_(0, slots, u / a)
         self.m2_sum.index_add_(0, slots, u * u / a)
@@ -453,7 +465,8 @@ class AffinitySampler:
             the group (:func:`~torch_affinity.spatial.share_weights`) and handed over to the point's
             own rays as they accumulate; a cell where the point's own ray came back black, with no
             ray of the group that returned light within :data:`LIT_REACH` cells, is accepted at
-            most at :data:`DARK_ACCEPTANCE`. Still unbiased (earlier rounds only). ``"pilot"``: the
+            most at :data:`DARK_ACCEPTANCE` (at most :data:`GROUP_DARK_ACCEPTANCE` where only
+            another point's ray did). Still unbiased (earlier rounds only). ``"pilot"``: the
             same, with the group maps first filled by a pilot: ``pilot_candidates`` candidates a
             point from an independent stream, traced before the rounds and not counted in the
             estimate (so unbiased too), whose time counts in the gather's. ``"efficient"`` only.
