@@ -513,10 +513,11 @@ def draw_round(
         rule_kind: the acceptance rule; current: (G,) float64 epoch of each slot's map;
             cells: (G * pixels, 5) float64 map records (epoch, then the channels: ``sum r w``,
             ``sum w``, and the efficient rule's ``sum u_pred^2 w`` and, with sharing, 1 where a
-            ray of the point came back black); a record whose epoch is not its slot's is empty; stats: (G, STATS) float64 per-slot
-            sums of the efficient rule (candidates, u / a, u^2 / a, u_pred^2 / a, 1 / a), then its
-            count of dimmed rays, whether it is settled, the sum v / a of its rays' visibility, and
-            the sum 1 - a of its candidates' rejection chances (``samplers.affinity.EfficiencyRule``);
+            ray of the point came back black); a record whose epoch is not its slot's is empty;
+            stats: (G, STATS) float64 per-slot sums of the efficient rule (candidates, u / a,
+            u^2 / a, u_pred^2 / a, 1 / a), then its count of dimmed rays, whether it is settled,
+            the sum v / a of its rays' visibility, and the sum 1 - a of its candidates' rejection
+            chances (``samplers.affinity.EfficiencyRule``);
             rule_f: (7,) float64 (prior, tol, floor, cost, candidates after which a point that has
             seen no dimmed ray settles (negative: never), candidates after which a point saving
             too few rays settles (negative: never), and the fewest expected rejections per
