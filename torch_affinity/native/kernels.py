@@ -686,8 +686,9 @@ def draw_round(
                 if scale > 0:
                     q = map_record(g, 0, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
                     pm2 = prior_m2
-                    qg = sg * pixels_per_slot + q - g * pixels_per_slot
+                    qg = 0
                     if gcells is not None:
+                        qg = sg * pixels_per_slot + q - g * pixels_per_slot
                         if lam > 0:
                             pm2 = prior_m2 * group_factor(gcells, qg, gcurrent[sg], vbar, lam)
                     a = efficient_acceptance(cells, q, current[g], scale, pm2, inv_pred, total_w, visible, prior, floor_)
@@ -856,11 +857,13 @@ def update_round(
                 v = 1.0
             if gcells is not None:  # the ray's visibility, into its group's map
                 sg = g // share
-                add_to_group(gcells, gtot, gcurrent, sg, sg * pixels_per_slot + q - g * pixels_per_slot, v, inv_a)
+                local = q - g * pixels_per_slot
+                qg = sg * pixels_per_slot + local
+                add_to_group(gcells, gtot, gcurrent, sg, qg, v, inv_a)
                 if got > 0:
-                    mark_lit(gcells, gcurrent, sg, sg * pixels_per_slot, q - g * pixels_per_slot, heights[0])
+                    mark_lit(gcells, gcurrent, sg, sg * pixels_per_slot, local, heights[0])
                 elif want > 0:
-                    gcells[sg * pixels_per_slot + q - g * pixels_per_slot, 4] = 1.0  # a ray of the group came back black here
+                    gcells[qg, 4] = 1.0  # a ray of the group came back black here
             if pilot:  # a pilot ray teaches the group only
                 continue
             stats[g, VISIBLE] += (v if want > 0 else 1.0) * inv_a  # nothing predicted: nothing occluded

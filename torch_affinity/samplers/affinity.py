@@ -277,19 +277,15 @@ class EfficiencyRule:
         """Add the visibility of pilot rays (a = 1) of points ``slots`` (N,) in cells ``pixels``
         (1, N) to their groups' maps: returned and predicted radiance (N, 3)."""
         if slots.numel():
-            v = luminance_ratio(returned, predicted).clamp(max=1.0)
-            self._add_to_groups(slots, pixels[0], v, torch.ones_like(v))
             got, want = luminance(returned.to(torch.float64)), luminance(predicted.to(torch.float64))
-            self._mark_lit(slots[got > 0], pixels[0, got > 0])
-            black = (got <= 0) & (want > 0)
-            self.group_black[self._group_pixels(slots[black], pixels[0, black])[1]] = True
+            v = ratio_of(got, want).clamp(max=1.0)
+            self._add_to_groups(slots, pixels[0], v, torch.ones_like(v), got, want)
 
-    def _mark_lit(self, slots: torch.Tensor, pix: torch.Tensor) -> None:
-        """Mark the cells within :data:`LIT_REACH` of cells ``pix`` (N,) of ``slots`` (N,) (rays
-        that returned light) in their groups' maps; rows stop at the poles, columns wrap."""
-        if not slots.numel():
+    def _mark_lit(self, groups: torch.Tensor, gpix: torch.Tensor) -> None:
+        """Mark the cells within :data:`LIT_REACH` of cells ``gpix`` (N,) of ``groups`` (N,) (rays
+        that returned light) in the groups' maps; rows stop at the poles, columns wrap."""
+        if not groups.numel():
             return
-        groups, gpix = self._group_pixels(slots, pix)
         h, pps = self.height, self.map.pixels_per_slot
         local = gpix - groups * pps
         row, col = local // (2 * h), local % (2 * h)
@@ -300,10 +296,17 @@ class EfficiencyRule:
         near = groups[:, None, None] * pps + rows * (2 * h) + cols
         self.lit_near[near[inside]] = True
 
-    def _add_to_groups(self, slots: torch.Tensor, pix: torch.Tensor, v: torch.Tensor, w: torch.Tensor) -> None:
+    def _add_to_groups(
+        self, slots: torch.Tensor, pix: torch.Tensor, v: torch.Tensor, w: torch.Tensor, got: torch.Tensor, want: torch.Tensor
+    ) -> None:
+        """Add rays (N,) of ``slots`` in cells ``pix`` to their groups' maps: visibility ``v`` with
+        weight ``w``, and the black and lit marks from their returned and predicted luminance
+        ``got`` and ``want`` (all (N,))."""
         groups, gpix = self._group_pixels(slots, pix)
         self.group_map.update(groups, None, v, w, gpix[None])
         self.group_total.index_add_(0, groups, torch.stack((v * w, w), 1))
+        self.group_black[gpix[(got <= 0) & (want > 0)]] = True
+        self._mark_lit(groups[got > 0], gpix[got > 0])
 
     def set_share_weights(self, weights: torch.Tensor) -> None:
         """Every slot's weight lambda (n_slots,) float64 of its group's evidence (for the tile
@@ -329,14 +332,14 @@ class EfficiencyRule:
         predicted = self.m2_predicted.clamp_min(1e-300)
         prior_m2 = (self.prior * m2)[slots]
         if self.share:
-            prior_m2 = prior_m2 * self._group_factor(slots, pixels[0])
+            groups, gpix = self._group_pixels(slots, pixels[0])
+            prior_m2 = prior_m2 * self._group_factor(slots, groups, gpix)
         a = _efficient_acceptance(
             pixels[0], slots, m.epoch, m.current, m.sum_rw, m.sum_w,
             prior_m2, scale, m.extra[0], 1.0 / predicted, self.inv_a,
             (self.m2_sum / predicted).clamp(MIN_VISIBLE, 1.0), self.floor, self.prior,
         )
         if self.share:  # black here, and no light of the group near: at most DARK_ACCEPTANCE
-            gpix = self._group_pixels(slots, pixels[0])[1]
             unlit = ~self.lit_near[gpix] & (scale[slots] > 0)
             a = torch.where(unlit & self.group_black[gpix], a.clamp(max=GROUP_DARK_ACCEPTANCE), a)
             a = torch.where(unlit & self.black[pixels[0]], a.clamp(max=DARK_ACCEPTANCE), a)
@@ -348,9 +351,9 @@ class EfficiencyRule:
         pps = self.map.pixels_per_slot
         return groups, groups * pps + (pix - slots * pps)
 
-    def _group_factor(self, slots: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
-        """The group factor (N,) of every candidate (:func:`group_factor`)."""
-        groups, gpix = self._group_pixels(slots, pix)
+    def _group_factor(self, slots: torch.Tensor, groups: torch.Tensor, gpix: torch.Tensor) -> torch.Tensor:
+        """The group factor (N,) of every candidate of ``slots`` (N,), in cells ``gpix`` (N,) of
+        the maps of ``groups`` (N,) (:meth:`_group_pixels`; :func:`group_factor`)."""
         total = self.group_total[groups]
         lam = self.share_weight[slots]
         lam = torch.where((lam > 0) & (total[:, 1] > 0) & (total[:, 0] > 0), lam, 0.0)
@@ -374,11 +377,8 @@ class EfficiencyRule:
         self.map.update(slots, None, u * u, w, feedback.pixels[:, learning], extra=(u_pred * u_pred * w)[None])
         if self.share and slots.numel():
             pix = feedback.pixels[0, learning]
-            self._add_to_groups(slots, pix, v, w)
-            black = (got <= 0) & (want > 0)
-            self.black[pix[black]] = True
-            self.group_black[self._group_pixels(slots[black], pix[black])[1]] = True
-            self._mark_lit(slots[got > 0], pix[got > 0])
+            self._add_to_groups(slots, pix, v, w, got, want)
+            self.black[pix[(got <= 0) & (want > 0)]] = True
         self.e_sum.index_add_(0, slots, u / a)
         self.m2_sum.index_add_(0, slots, u * u / a)
         self.m2_predicted.index_add_(0, slots, u_pred * u_pred / a)
