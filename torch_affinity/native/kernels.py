@@ -372,8 +372,9 @@ def efficient_terms(stats, g, cost, prior):
 
 
 @_inline
-def efficient_acceptance(cells, q, epoch, scale, prior_m2, inv_pred, total_w, visible, prior, floor_):
-    """``samplers.affinity._efficient_acceptance`` of map record ``q`` (``scale > 0``)."""
+def efficient_acceptance(cells, q, epoch, scale, prior_m2, inv_pred, total_w, unseen, prior, floor_):
+    """``samplers.affinity._efficient_acceptance`` of map record ``q`` (``scale > 0``;
+    ``unseen``: ``1 / v - 1`` of the point's visible share v, the same every candidate of a round)."""
     s2 = 0.0
     t = 0.0
     share = 0.0
@@ -382,7 +383,8 @@ def efficient_acceptance(cells, q, epoch, scale, prior_m2, inv_pred, total_w, vi
         t = cells[q, 2]
         share = cells[q, 3] * inv_pred
     rho = (share * total_w + prior) / (t + prior)
-    rho = rho * (1.0 + (1.0 / visible - 1.0) * clamp(1.0 - BRIGHT_CELL / rho, 0.0, 1.0))
+    if rho > BRIGHT_CELL:  # (else the clamp is 0 and rho stays exactly what it is)
+        rho = rho * (1.0 + unseen * clamp(1.0 - BRIGHT_CELL / rho, 0.0, 1.0))
     a = scale * math.sqrt((s2 + prior_m2 * rho) / (t + prior))
     guard = share * share
     guard = guard * guard
@@ -418,7 +420,9 @@ def open_group_record(gcells, gcurrent, sg, qg):
 @_inline
 def mark_lit(gcells, gcurrent, sg, base, local, h):
     """``EfficiencyRule._mark_lit`` of one ray: flag the cells within ``LIT_REACH`` of cell
-    ``local`` in group ``sg``'s map (records from ``base``); rows stop at the poles, columns wrap."""
+    ``local`` in group ``sg``'s map (records from ``base``) with 1, and the cell itself with 2 (its
+    neighbourhood is marked: a later lit ray there changes nothing); rows stop at the poles,
+    columns wrap."""
     row = local // (2 * h)
     col = local - row * (2 * h)
     for dr in range(-LIT_REACH, LIT_REACH + 1):
@@ -429,7 +433,9 @@ def mark_lit(gcells, gcurrent, sg, base, local, h):
             cc = (col + dc) % (2 * h)
             qg = base + rr * (2 * h) + cc
             open_group_record(gcells, gcurrent, sg, qg)
-            gcells[qg, 3] = 1.0
+            if gcells[qg, 3] == 0.0:
+                gcells[qg, 3] = 1.0
+    gcells[base + local, 3] = 2.0
 
 
 @_inline
@@ -597,7 +603,7 @@ def draw_round(
             # is >= 1 every acceptance of the round is exactly 1 (no map lookup needed).
             total_w = stats[g, 4]
             mp = stats[g, 3]
-            visible = clamp(stats[g, 2] / (mp if mp > 1e-300 else 1e-300), MIN_VISIBLE, 1.0)
+            unseen = 1.0 / clamp(stats[g, 2] / (mp if mp > 1e-300 else 1e-300), MIN_VISIBLE, 1.0) - 1.0
             f_min = 1.0 - 1e-9
             if gcells is not None:
                 if lam > 0:
@@ -616,6 +622,7 @@ def draw_round(
         kept = 0
         n_counted = 0
         saved = 0.0  # sum of 1 - a over the round's candidates that met the rule
+        last_q, last_a = -1, 1.0  # the record of the slot's last acceptance this round, and that acceptance
         for j in range(k_max):
             if budget == TRACED and kept >= remaining:
                 break
@@ -685,19 +692,23 @@ def draw_round(
             if rule_kind == EFFICIENT:
                 if scale > 0:
                     q = map_record(g, 0, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
-                    pm2 = prior_m2
-                    qg = 0
-                    if gcells is not None:
-                        qg = sg * pixels_per_slot + q - g * pixels_per_slot
-                        if lam > 0:
-                            pm2 = prior_m2 * group_factor(gcells, qg, gcurrent[sg], vbar, lam)
-                    a = efficient_acceptance(cells, q, current[g], scale, pm2, inv_pred, total_w, visible, prior, floor_)
-                    if gcells is not None and gcells[qg, 0] == gcurrent[sg] and gcells[qg, 4] > 0 and not gcells[qg, 3] > 0:
-                        # Black for the group here, and no light of the group near.
-                        if cells[q, 0] == current[g] and cells[q, 4] > 0:
-                            a = min(a, DARK_ACCEPTANCE)  # black for the point itself
-                        else:
-                            a = min(a, GROUP_DARK_ACCEPTANCE)
+                    if q == last_q:  # the maps change only between rounds: the same acceptance
+                        a = last_a
+                    else:
+                        pm2 = prior_m2
+                        qg = 0
+                        if gcells is not None:
+                            qg = sg * pixels_per_slot + q - g * pixels_per_slot
+                            if lam > 0:
+                                pm2 = prior_m2 * group_factor(gcells, qg, gcurrent[sg], vbar, lam)
+                        a = efficient_acceptance(cells, q, current[g], scale, pm2, inv_pred, total_w, unseen, prior, floor_)
+                        if gcells is not None and gcells[qg, 0] == gcurrent[sg] and gcells[qg, 4] > 0 and not gcells[qg, 3] > 0:
+                            # Black for the group here, and no light of the group near.
+                            if cells[q, 0] == current[g] and cells[q, 4] > 0:
+                                a = min(a, DARK_ACCEPTANCE)  # black for the point itself
+                            else:
+                                a = min(a, GROUP_DARK_ACCEPTANCE)
+                        last_q, last_a = q, a
             elif rule_kind == PAPER:
                 for level in range(levels):
                     q = map_record(g, level, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
@@ -860,7 +871,7 @@ def update_round(
                 local = q - g * pixels_per_slot
                 qg = sg * pixels_per_slot + local
                 add_to_group(gcells, gtot, gcurrent, sg, qg, v, inv_a)
-                if got > 0:
+                if got > 0 and gcells[qg, 3] != 2.0:  # (2: this cell's neighbourhood is marked already)
                     mark_lit(gcells, gcurrent, sg, sg * pixels_per_slot, local, heights[0])
                 elif want > 0:
                     gcells[qg, 4] = 1.0  # a ray of the group came back black here
