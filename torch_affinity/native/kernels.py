@@ -483,6 +483,35 @@ def luminance(r, g, b):
     return r * LUM_R + g * LUM_G + b * LUM_B
 
 
+@_inline
+def returned(r, hit, emissive, face_radiance, ray_Le, ray_w):
+    """Ray ``r``'s radiance (float32 x 3), its weight in the sums (0 when a black occluder stopped
+    it), and whether it returned light, from its Embree answer (see :func:`update_round`)."""
+    w = ray_w[r]
+    if emissive:
+        if hit[r] >= 0:
+            return face_radiance[hit[r], 0], face_radiance[hit[r], 1], face_radiance[hit[r], 2], w
+        return ray_Le[r, 0], ray_Le[r, 1], ray_Le[r, 2], w
+    return ray_Le[r, 0], ray_Le[r, 1], ray_Le[r, 2], (0.0 if hit[r] == 0 else w)
+
+
+@_inline
+def add_to_cells(cells, q, epoch, u, u_pred, inv_a, black):
+    """Add a ray's ``u^2 / a``, ``1 / a`` and ``u_pred^2 / a`` to record ``q`` of its point's map
+    (emptied first when it is from an earlier gather); ``black``: flag it black (sharing)."""
+    if cells[q, 0] != epoch:
+        cells[q, 1] = 0.0
+        cells[q, 2] = 0.0
+        cells[q, 3] = 0.0
+        cells[q, 4] = 0.0
+        cells[q, 0] = epoch
+    if black:
+        cells[q, 4] = 1.0  # the point's own ray came back black here
+    cells[q, 1] += u * u * inv_a
+    cells[q, 2] += inv_a
+    cells[q, 3] += u_pred * u_pred * inv_a
+
+
 @_jit
 def draw_round(
     points, active, K, budget, goal, limit, done, n_traced, normals, origins, ids,
@@ -814,18 +843,7 @@ def update_round(
         g = ray_slot[r]
         p = points[g]
         traced_here[g] += 1
-        w = ray_w[r]
-        if emissive:
-            occluded = hit[r] >= 0
-            if occluded:
-                L0, L1, L2 = face_radiance[hit[r], 0], face_radiance[hit[r], 1], face_radiance[hit[r], 2]
-            else:
-                L0, L1, L2 = ray_Le[r, 0], ray_Le[r, 1], ray_Le[r, 2]
-            value_w = w
-        else:
-            occluded = hit[r] == 0
-            L0, L1, L2 = ray_Le[r, 0], ray_Le[r, 1], ray_Le[r, 2]
-            value_w = 0.0 if occluded else w
+        L0, L1, L2, value_w = returned(r, hit, emissive, face_radiance, ray_Le, ray_w)
         d0 = np.float64(L0) * value_w - shift[p, 0]
         d1 = np.float64(L1) * value_w - shift[p, 1]
         d2 = np.float64(L2) * value_w - shift[p, 2]
@@ -883,18 +901,10 @@ def update_round(
             bw = ray_bw[r]
             u = got * bw
             u_pred = want * bw
-            if cells[q, 0] != current[g]:
-                cells[q, 1] = 0.0
-                cells[q, 2] = 0.0
-                cells[q, 3] = 0.0
-                cells[q, 4] = 0.0
-                cells[q, 0] = current[g]
-            if gcells is not None and got <= 0 and want > 0:
-                cells[q, 4] = 1.0  # the point's own ray came back black here
+            if not (settle_after >= 0 and stats[g, 0] < settle_after and stats[g, 0] + counted[g] >= settle_after):
+                add_to_cells(cells, q, current[g], u, u_pred, inv_a, gcells is not None and got <= 0 and want > 0)
+            # (else the point may settle at this round's check: its map is filled after it, if needed)
             uu = u * u
-            cells[q, 1] += uu * inv_a
-            cells[q, 2] += inv_a
-            cells[q, 3] += u_pred * u_pred * inv_a
             stats[g, 1] += u / a
             stats[g, 2] += uu / a
             stats[g, 3] += u_pred * u_pred / a
@@ -931,10 +941,24 @@ def update_round(
         # The settle check, once, at the round in which a point reaches ``settle_after``
         # candidates: it settles if no ray was dimmed, or if every ray of the round fell in a cell
         # holding all of the point's predicted second moment (its acceptance is 1 whatever the
-        # cell returns: a one-pixel sun); ``EfficiencyRule.count``.
+        # cell returns: a one-pixel sun); ``EfficiencyRule.count``. First the round's rays go
+        # into the maps of the points that may go on adapting (in the same order: the same sums).
         for r in range(n_rays):
             g = ray_slot[r]
-            if check[g] != 1 or stats[g, DIMMED] == 0:
+            if check[g] != 1 or stats[g, SETTLED] > 0 or stats[g, DIMMED] == 0:
+                continue
+            L0, L1, L2, value_w = returned(r, hit, emissive, face_radiance, ray_Le, ray_w)
+            got = luminance(np.float64(L0), np.float64(L1), np.float64(L2)) if value_w > 0 else 0.0
+            want = luminance(np.float64(ray_Le[r, 0]), np.float64(ray_Le[r, 1]), np.float64(ray_Le[r, 2]))
+            theta, phi = 0.0, 0.0
+            if fine_levels:
+                theta, phi = map_angles(ray_wi[r, 0], ray_wi[r, 1], ray_wi[r, 2], R)
+            q = map_record(g, 0, ray_er[r], ray_ec[r], theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
+            bw = ray_bw[r]
+            add_to_cells(cells, q, current[g], got * bw, want * bw, 1.0 / ray_a[r], gcells is not None and got <= 0 and want > 0)
+        for r in range(n_rays):
+            g = ray_slot[r]
+            if check[g] != 1 or stats[g, SETTLED] > 0 or stats[g, DIMMED] == 0:
                 continue
             theta, phi = 0.0, 0.0
             if fine_levels:
