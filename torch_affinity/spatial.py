@@ -7,6 +7,7 @@ point's acceptance use its group's rays of earlier rounds, weighted by :func:`sh
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 NORMAL_CLASSES = 4
@@ -16,7 +17,7 @@ POSITION_BITS = 16
 """Bits per axis of the quantised positions of the Morton code."""
 
 
-def _spread_bits(x: torch.Tensor) -> torch.Tensor:
+def _spread_bits(x: np.ndarray) -> np.ndarray:
     """Bits 0..15 of ``x`` (int64) moved to bits 0, 3, 6, ..., 45 (two zero bits between)."""
     x = x & 0xFFFF
     x = (x | (x << 16)) & 0x0000FF0000FF
@@ -29,11 +30,11 @@ def _spread_bits(x: torch.Tensor) -> torch.Tensor:
 def morton_codes(positions: torch.Tensor) -> torch.Tensor:
     """Morton codes (P,) int64 of positions (P, 3) quantised to 16 bits per axis over the cube
     that bounds them (one scale for the three axes, so that cells are cubes)."""
-    p = positions.to(torch.float64)
-    lo = p.amin(0)
-    extent = float((p.amax(0) - lo).max())
-    q = ((p - lo) / max(extent, 1e-300) * ((1 << POSITION_BITS) - 1)).round().to(torch.int64)
-    return _spread_bits(q[:, 0]) | (_spread_bits(q[:, 1]) << 1) | (_spread_bits(q[:, 2]) << 2)
+    p = positions.to(torch.float64).numpy()
+    lo = p.min(0)
+    extent = float((p.max(0) - lo).max())
+    q = np.rint((p - lo) / max(extent, 1e-300) * ((1 << POSITION_BITS) - 1)).astype(np.int64)
+    return torch.from_numpy(_spread_bits(q[:, 0]) | (_spread_bits(q[:, 1]) << 1) | (_spread_bits(q[:, 2]) << 2))
 
 
 def spatial_order(positions: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
@@ -45,8 +46,8 @@ def spatial_order(positions: torch.Tensor, normals: torch.Tensor) -> torch.Tenso
     if positions.shape[0] == 0:
         return torch.zeros(0, dtype=torch.int64)
     n = torch.nn.functional.normalize(normals.to(torch.float64), dim=1)
-    key = octahedral_bin(n, NORMAL_CLASSES) << (3 * POSITION_BITS) | morton_codes(positions)
-    return torch.sort(key, stable=True).indices
+    key = (octahedral_bin(n, NORMAL_CLASSES).numpy() << (3 * POSITION_BITS)) | morton_codes(positions).numpy()
+    return torch.from_numpy(np.argsort(key, kind="stable"))
 
 
 def share_weights(positions: torch.Tensor, normals: torch.Tensor, size: int) -> torch.Tensor:
@@ -57,15 +58,15 @@ def share_weights(positions: torch.Tensor, normals: torch.Tensor, size: int) -> 
     P = positions.shape[0]
     if P == 0:
         return torch.zeros(0, dtype=torch.float64)
-    x = positions.to(torch.float64)
-    n = torch.nn.functional.normalize(normals.to(torch.float64), dim=1)
-    group = torch.arange(P) // size
-    G = int(group[-1]) + 1
-    count = torch.bincount(group, minlength=G).to(torch.float64)[:, None]
-    centre = torch.zeros(G, 3, dtype=torch.float64).index_add_(0, group, x) / count
-    mean_n = torch.nn.functional.normalize(torch.zeros(G, 3, dtype=torch.float64).index_add_(0, group, n), dim=1)
+    x = positions.to(torch.float64).numpy()
+    n = torch.nn.functional.normalize(normals.to(torch.float64), dim=1).numpy()
+    group = np.arange(P) // size
+    count = np.bincount(group).astype(np.float64)
+    centre = np.add.reduceat(x, np.arange(0, P, size), axis=0) / count[:, None]
+    mean_n = np.add.reduceat(n, np.arange(0, P, size), axis=0)
+    mean_n /= np.maximum(np.sqrt((mean_n * mean_n).sum(1)), 1e-12)[:, None]
     d2 = ((x - centre[group]) ** 2).sum(1)
-    r2 = torch.zeros(G, dtype=torch.float64).index_add_(0, group, d2) / count[:, 0]
-    facing = (n * mean_n[group]).sum(1).clamp_min(0.0) ** 2
-    near = torch.exp(-d2 / (2.0 * r2[group]).clamp_min(1e-300))
-    return torch.where(count[group, 0] > 1, facing * near, 0.0)
+    r2 = np.bincount(group, weights=d2) / count
+    facing = np.maximum((n * mean_n[group]).sum(1), 0.0) ** 2
+    near = np.exp(-d2 / np.maximum(2.0 * r2[group], 1e-300))
+    return torch.from_numpy(np.where(count[group] > 1, facing * near, 0.0))
