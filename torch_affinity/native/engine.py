@@ -258,19 +258,24 @@ class _Workspace:
         self.first_ray = np.zeros(group, np.int64)
         self.traced_here = np.zeros(group, np.int64)
         self.check = np.zeros(group, np.int64)
+        self.deferred = np.zeros(group, np.bool_)
         groups = -(-group // share) if share else 1
         self.gcurrent = np.zeros(groups, np.float64)
         self.gcells = np.zeros((groups * pixels if share else 1, 5), np.float64)
         self.gtot = np.zeros((groups, 2), np.float64)
 
 
-KEPT_WORKSPACE_SHAPES = 2
-"""Workspace shapes kept between gathers (about 2 MB a thread for the default map: 16 points)."""
-
 KEPT_WORKSPACE_BYTES = 1 << 26
 """Largest maps a kept workspace may hold (bigger ones are freed after their gather)."""
 
+KEPT_WORKSPACES_TOTAL = 1 << 28
+"""Most bytes of all kept workspaces together (about 2 MB a thread for the default map and a
+round of 16 candidates: dozens of shapes); the least recently used shape goes first, so gathers
+that alternate between several samplers (a benchmark) keep theirs (a new one costs about 0.2 ms
+of page faults a gather here)."""
+
 _free_workspaces: dict[tuple[int, int, int, int], list[_Workspace]] = {}
+_kept_bytes = 0
 _workspaces_lock = threading.Lock()
 
 
@@ -294,28 +299,38 @@ def _pool(threads: int) -> ThreadPoolExecutor:
         return pool
 
 
+def _workspace_bytes(ws: _Workspace) -> int:
+    return sum(v.nbytes for v in vars(ws).values() if isinstance(v, np.ndarray))
+
+
 def _take_workspace(shape: tuple[int, int, int, int]) -> _Workspace:
     """A workspace of ``shape`` (group, pixels, rays, share): a free one kept from an earlier
     group or gather (its maps are emptied by the epoch bumps, and its pages are already mapped:
     a new one faults in about 2,000 pages of maps on first use), else a new one."""
+    global _kept_bytes
     with _workspaces_lock:
         free = _free_workspaces.get(shape)
         if free:
-            return free.pop()
+            ws = free.pop()
+            _kept_bytes -= _workspace_bytes(ws)
+            return ws
     return _Workspace(*shape)
 
 
 def _give_back(shape: tuple[int, int, int, int], ws: _Workspace) -> None:
-    """Keep ``ws`` for a later group or gather (at most :data:`KEPT_WORKSPACE_SHAPES` shapes, and
-    maps of at most :data:`KEPT_WORKSPACE_BYTES`)."""
+    """Keep ``ws`` for a later group or gather (maps of at most :data:`KEPT_WORKSPACE_BYTES`;
+    the least recently returned shapes are let go beyond :data:`KEPT_WORKSPACES_TOTAL`)."""
+    global _kept_bytes
     if ws.cells.nbytes + ws.gcells.nbytes > KEPT_WORKSPACE_BYTES:
         return
     with _workspaces_lock:
-        if shape not in _free_workspaces:
-            while len(_free_workspaces) >= KEPT_WORKSPACE_SHAPES:
-                del _free_workspaces[next(iter(_free_workspaces))]
-            _free_workspaces[shape] = []
-        _free_workspaces[shape].append(ws)
+        kept = _free_workspaces.pop(shape, [])
+        kept.append(ws)
+        _free_workspaces[shape] = kept  # (re-inserted: the most recently used shape is last)
+        _kept_bytes += _workspace_bytes(ws)
+        while _kept_bytes > KEPT_WORKSPACES_TOTAL and len(_free_workspaces) > 1:
+            for old in _free_workspaces.pop(next(iter(_free_workspaces))):
+                _kept_bytes -= _workspace_bytes(old)
 
 
 @dataclass
@@ -491,7 +506,7 @@ def run(
                     *shared,
                     ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
                     not emissive,
-                    sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, ws.traced_here, ws.check,
+                    sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, ws.traced_here, ws.check, ws.deferred,
                     *pilot_args, ws.pilot_stats, ws.pilot_active,
                     emissive, face_radiance, scene_ptr, occluded1, intersect1, ws.hit, ws.rayhit, timed, clock, ws.timespec, ws.seconds,
                 )

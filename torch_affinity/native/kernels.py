@@ -449,6 +449,17 @@ def add_to_group(gcells, gtot, gcurrent, sg, qg, v, w):
 
 
 @_inline
+def ray_to_group(gcells, gtot, gcurrent, sg, qg, local, v, inv_a, got, want, pixels_per_slot, h):
+    """A ray into its group ``sg``'s map (record ``qg``, cell ``local``): its visibility ``v``
+    weighted ``inv_a``, and the lit (:func:`mark_lit`) or black mark of its cell."""
+    add_to_group(gcells, gtot, gcurrent, sg, qg, v, inv_a)
+    if got > 0 and gcells[qg, 3] != 2.0:  # (2: this cell's neighbourhood is marked already)
+        mark_lit(gcells, gcurrent, sg, sg * pixels_per_slot, local, h)
+    elif got <= 0 and want > 0:
+        gcells[qg, 4] = 1.0  # a ray of the group came back black here
+
+
+@_inline
 def map_layout(heights, nested):
     """Whether some level is finer than the environment map (cells from the angles), and the
     records of one slot's map."""
@@ -792,7 +803,7 @@ def update_round(
     points, active, budget, goal, limit, n_rays, hit, emissive, face_radiance,
     ray_slot, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
     count, shift, sum1, sum2, n_traced, done,
-    rule_kind, current, cells, stats, rule_f, heights, offsets, row_terms, col_cells, nested, R, traced_buffer, check,
+    rule_kind, current, cells, stats, rule_f, heights, offsets, row_terms, col_cells, nested, R, traced_buffer, check, deferred,
     share, gcells, gtot, gcurrent, pilot,
 ):
     """Fold one round's trace into the moments, the traced counts and the rule's state.
@@ -806,7 +817,8 @@ def update_round(
         count, shift, sum1, sum2: (P,) int64 and (P, 3) float64 moments (``gather._Moments``).
         n_traced, done: (P,) int64 totals, advanced here.
         rule_kind .. nested: the rule's state, as in :func:`draw_round`; R: (9,) float64
-            the map-to-world rotation; traced_buffer, check: (G,) int64 scratch; share .. gcurrent:
+            the map-to-world rotation; traced_buffer, check: (G,) int64 scratch; deferred: (G,)
+            bool scratch; share .. gcurrent:
             the groups' shared maps, as in :func:`draw_round`; pilot: the rays are a pilot's,
             which only add their visibility to the groups' maps (the sums given are scratch).
 
@@ -839,6 +851,21 @@ def update_round(
     traced_here = traced_buffer
     for g in range(G):
         traced_here[g] = 0
+        deferred[g] = False
+    if gcells is not None and rule_kind == EFFICIENT and not pilot and settle_after >= 0:
+        # A group whose every adapting point is at its settle check keeps the round's rays out
+        # of its map until the checks: if all its points settle, nothing reads the map again.
+        for g0 in range(0, G, share):
+            g1 = min(G, g0 + share)
+            waits = False
+            for g in range(g0, g1):
+                if counted[g] > 0 and stats[g, SETTLED] == 0:
+                    if not (stats[g, 0] < settle_after and stats[g, 0] + counted[g] >= settle_after):
+                        waits = False
+                        break
+                    waits = True
+            for g in range(g0, g1):
+                deferred[g] = waits
     for r in range(n_rays):
         g = ray_slot[r]
         p = points[g]
@@ -884,15 +911,10 @@ def update_round(
             v = ratio(got, want)
             if v > 1.0:
                 v = 1.0
-            if gcells is not None:  # the ray's visibility, into its group's map
+            if gcells is not None and not deferred[g]:  # the ray's visibility, into its group's map
                 sg = g // share
                 local = q - g * pixels_per_slot
-                qg = sg * pixels_per_slot + local
-                add_to_group(gcells, gtot, gcurrent, sg, qg, v, inv_a)
-                if got > 0 and gcells[qg, 3] != 2.0:  # (2: this cell's neighbourhood is marked already)
-                    mark_lit(gcells, gcurrent, sg, sg * pixels_per_slot, local, heights[0])
-                elif want > 0:
-                    gcells[qg, 4] = 1.0  # a ray of the group came back black here
+                ray_to_group(gcells, gtot, gcurrent, sg, sg * pixels_per_slot + local, local, v, inv_a, got, want, pixels_per_slot, heights[0])
             if pilot:  # a pilot ray teaches the group only
                 continue
             stats[g, VISIBLE] += (v if want > 0 else 1.0) * inv_a  # nothing predicted: nothing occluded
@@ -969,6 +991,32 @@ def update_round(
         for g in range(G):
             if check[g] == 1:
                 stats[g, SETTLED] = 1.0
+        if gcells is not None:
+            # The deferred groups with a point still adapting: their rays in the same order.
+            for g0 in range(0, G, share):
+                g1 = min(G, g0 + share)
+                live = False
+                for g in range(g0, g1):
+                    live = live or (deferred[g] and stats[g, SETTLED] == 0)
+                for g in range(g0, g1):
+                    deferred[g] = live
+            for r in range(n_rays):
+                g = ray_slot[r]
+                if not deferred[g]:
+                    continue
+                L0, L1, L2, value_w = returned(r, hit, emissive, face_radiance, ray_Le, ray_w)
+                got = luminance(np.float64(L0), np.float64(L1), np.float64(L2)) if value_w > 0 else 0.0
+                want = luminance(np.float64(ray_Le[r, 0]), np.float64(ray_Le[r, 1]), np.float64(ray_Le[r, 2]))
+                v = ratio(got, want)
+                if v > 1.0:
+                    v = 1.0
+                theta, phi = 0.0, 0.0
+                if fine_levels:
+                    theta, phi = map_angles(ray_wi[r, 0], ray_wi[r, 1], ray_wi[r, 2], R)
+                q = map_record(g, 0, ray_er[r], ray_ec[r], theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
+                sg = g // share
+                local = q - g * pixels_per_slot
+                ray_to_group(gcells, gtot, gcurrent, sg, sg * pixels_per_slot + local, local, v, 1.0 / ray_a[r], got, want, pixels_per_slot, heights[0])
     still = 0
     for g in range(G):
         p = points[g]
@@ -1035,7 +1083,7 @@ def run_groups(
     rule_kind, current, cells, stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
     share, share_w, gcells, gtot, gcurrent,
     ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark,
-    count, shift, sum1, sum2, n_traced, traced_buffer, check,
+    count, shift, sum1, sum2, n_traced, traced_buffer, check, deferred,
     pilot_K, pilot_keys, pilot_goal, pilot_done, p_count, p_shift, p_sum1, p_sum2, p_traced, pilot_stats, pilot_active,
     emissive, face_radiance, scene, occluded1, intersect1, hit, rayhit, timed, clock, timespec, seconds,
 ):
@@ -1051,7 +1099,7 @@ def run_groups(
         K: candidates per slot a round; settled_K: candidates per slot a round once every
             active slot of the efficient rule has settled (checked before every round; the rule
             is then :data:`NO_RULE`: a = 1, the same rays and estimates, the base's passes).
-        active, current, stats, counted, first_ray, traced_buffer, check: (group,) per-slot
+        active, current, stats, counted, first_ray, traced_buffer, check, deferred: (group,) per-slot
             arrays of the workspace; the rest up to ``check``: as in :func:`draw_round` and
             :func:`update_round`.
         pilot_K .. pilot_active: a pilot (``share="pilot"``; ``pilot_K`` 0: none): candidates per
@@ -1136,7 +1184,7 @@ def run_groups(
             points, act, bud, gl, lim, n, hit, emissive, face_radiance,
             ray_slot, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray,
             c_, sh_, s1_, s2_, nt_, dn,
-            kind, current, cells, st, rule_f, heights, offsets, row_terms, col_cells, nested, R, traced_buffer, check,
+            kind, current, cells, st, rule_f, heights, offsets, row_terms, col_cells, nested, R, traced_buffer, check, deferred,
             share, gcells, gtot, gcurrent, pilot,
         )
         if still < 0:
