@@ -177,6 +177,33 @@ def test_kept_workspaces_give_the_same_results(room, shadow) -> None:
     assert_same(native_r, ta.gather_irradiance(sky.scene(), sky.positions, sky.normals, sampler, 256, seed=2, engine="torch"))
 
 
+def test_alternating_samplers_keep_their_workspaces(room, monkeypatch) -> None:
+    """Gathers that alternate between samplers of four workspace shapes (no rule, the efficient
+    rule, shared learning, another map) make each workspace once and then reuse it, within the
+    byte budget of the kept ones; the least recently used shape is the one let go."""
+    scene, made = room.scene(), samplers(room.env)
+    names = ("env", "efficient(env)", "efficient(env) group", "efficient(env) equal-area")
+    for name in names:  # every shape made once
+        ta.gather_irradiance(scene, room.positions, room.normals, made[name](), 64, seed=1, threads=1)
+    created = []
+    original = native._Workspace.__init__
+
+    def counting(self, *shape):
+        created.append(shape)
+        original(self, *shape)
+
+    monkeypatch.setattr(native._Workspace, "__init__", counting)
+    for _ in range(3):
+        for name in names:
+            ta.gather_irradiance(scene, room.positions, room.normals, made[name](), 64, seed=1, threads=1)
+    assert created == []
+    assert 0 < native._kept_bytes <= native.KEPT_WORKSPACES_TOTAL
+    monkeypatch.setattr(native, "KEPT_WORKSPACES_TOTAL", 1)  # room for the newest shape only
+    ta.gather_irradiance(scene, room.positions, room.normals, made["env"](), 64, seed=1, threads=1)
+    assert len(native._free_workspaces) == 1
+    assert native._kept_bytes == sum(native._workspace_bytes(w) for kept in native._free_workspaces.values() for w in kept)
+
+
 def test_per_point_budgets_and_predicted(room) -> None:
     scene = room.scene()
     budgets = torch.arange(len(room.positions)) % 37 + 1
