@@ -496,14 +496,29 @@ def luminance(r, g, b):
 
 @_inline
 def returned(r, hit, emissive, face_radiance, ray_Le, ray_w):
-    """Ray ``r``'s radiance (float32 x 3), its weight in the sums (0 when a black occluder stopped
-    it), and whether it returned light, from its Embree answer (see :func:`update_round`)."""
+    """Ray ``r``'s radiance (float32 x 3) and its weight in the sums (0 when a black occluder
+    stopped it), from its Embree answer ``hit`` (see :func:`update_round`)."""
     w = ray_w[r]
     if emissive:
         if hit[r] >= 0:
             return face_radiance[hit[r], 0], face_radiance[hit[r], 1], face_radiance[hit[r], 2], w
         return ray_Le[r, 0], ray_Le[r, 1], ray_Le[r, 2], w
     return ray_Le[r, 0], ray_Le[r, 1], ray_Le[r, 2], (0.0 if hit[r] == 0 else w)
+
+
+@_inline
+def ray_feedback(r, g, hit, emissive, face_radiance, ray_Le, ray_w, ray_wi, ray_er, ray_ec, R, fine_levels, pixels_per_slot, heights, offsets, row_terms,
+                 col_cells, nested):
+    """Ray ``r``'s returned and predicted luminance and its record in slot ``g``'s map (for the
+    passes that fold a round's rays into the maps after the settle check)."""
+    L0, L1, L2, value_w = returned(r, hit, emissive, face_radiance, ray_Le, ray_w)
+    got = luminance(np.float64(L0), np.float64(L1), np.float64(L2)) if value_w > 0 else 0.0
+    want = luminance(np.float64(ray_Le[r, 0]), np.float64(ray_Le[r, 1]), np.float64(ray_Le[r, 2]))
+    theta, phi = 0.0, 0.0
+    if fine_levels:
+        theta, phi = map_angles(ray_wi[r, 0], ray_wi[r, 1], ray_wi[r, 2], R)
+    q = map_record(g, 0, ray_er[r], ray_ec[r], theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
+    return got, want, q
 
 
 @_inline
@@ -969,13 +984,9 @@ def update_round(
             g = ray_slot[r]
             if check[g] != 1 or stats[g, SETTLED] > 0 or stats[g, DIMMED] == 0:
                 continue
-            L0, L1, L2, value_w = returned(r, hit, emissive, face_radiance, ray_Le, ray_w)
-            got = luminance(np.float64(L0), np.float64(L1), np.float64(L2)) if value_w > 0 else 0.0
-            want = luminance(np.float64(ray_Le[r, 0]), np.float64(ray_Le[r, 1]), np.float64(ray_Le[r, 2]))
-            theta, phi = 0.0, 0.0
-            if fine_levels:
-                theta, phi = map_angles(ray_wi[r, 0], ray_wi[r, 1], ray_wi[r, 2], R)
-            q = map_record(g, 0, ray_er[r], ray_ec[r], theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
+            got, want, q = ray_feedback(
+                r, g, hit, emissive, face_radiance, ray_Le, ray_w, ray_wi, ray_er, ray_ec, R, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested,
+            )
             bw = ray_bw[r]
             add_to_cells(cells, q, current[g], got * bw, want * bw, 1.0 / ray_a[r], gcells is not None and got <= 0 and want > 0)
         for r in range(n_rays):
@@ -1004,16 +1015,12 @@ def update_round(
                 g = ray_slot[r]
                 if not deferred[g]:
                     continue
-                L0, L1, L2, value_w = returned(r, hit, emissive, face_radiance, ray_Le, ray_w)
-                got = luminance(np.float64(L0), np.float64(L1), np.float64(L2)) if value_w > 0 else 0.0
-                want = luminance(np.float64(ray_Le[r, 0]), np.float64(ray_Le[r, 1]), np.float64(ray_Le[r, 2]))
+                got, want, q = ray_feedback(
+                    r, g, hit, emissive, face_radiance, ray_Le, ray_w, ray_wi, ray_er, ray_ec, R, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested,
+                )
                 v = ratio(got, want)
                 if v > 1.0:
                     v = 1.0
-                theta, phi = 0.0, 0.0
-                if fine_levels:
-                    theta, phi = map_angles(ray_wi[r, 0], ray_wi[r, 1], ray_wi[r, 2], R)
-                q = map_record(g, 0, ray_er[r], ray_ec[r], theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
                 sg = g // share
                 local = q - g * pixels_per_slot
                 ray_to_group(gcells, gtot, gcurrent, sg, sg * pixels_per_slot + local, local, v, 1.0 / ray_a[r], got, want, pixels_per_slot, heights[0])
