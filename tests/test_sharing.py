@@ -53,8 +53,9 @@ def test_sphere_cap_unbiased_with_sharing(base: str, share: str) -> None:
     env = ta.EnvironmentMap.constant(1.0, 16)
     P, M = 512, 128
     pos, nrm = up_points(P)
-    # (All at the origin, where the closed form holds: the groups share everything.)
-    sampler = ta.AffinitySampler(bases(env)[base], **{**SHARED, "share": share})
+    # (All at the origin, where the closed form holds: the groups share everything; groups of 64
+    # learn the cap fast enough that every base rejects over 10% of its rays.)
+    sampler = ta.AffinitySampler(bases(env)[base], **{**SHARED, "share": share, "share_size": 64})
     r = ta.gather_irradiance(sphere_cap_scene(), pos, nrm, sampler, M, seed=7)
     exact = math.pi * (1 - (R_CAP / D_CAP) ** 2)
     assert detectable_relative_bias(r.irradiance[:, 0], exact) < 0.01

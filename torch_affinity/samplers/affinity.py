@@ -200,8 +200,13 @@ def _efficient_acceptance(
 SHARE_PILOT_SEED = 0x27D4EB2F
 """Mixed into the seed of a pilot's numbers (``share="pilot"``): independent of the gather's."""
 
-SHARE_KAPPA = 1.0
-"""Pseudo-rays of the group's mean visibility in every cell of its map (shrinks rho to 1)."""
+SHARE_KAPPA = 4.0
+"""Pseudo-rays of the group's mean visibility in every cell of its map (shrinks the group factor
+to 1). Measured against 1 (the earlier default) once the black and lit marks had come in, equal
+traced rays, 1024 points, 4 seeds, 256 candidates: the room 2.48x -> 2.55x, the two-window room
+2.84x -> 2.89x, clutter 1.20x -> 1.23x, the shadow 1.12x (over MIS 1.58x -> 1.66x, 1.59x -> 1.71x,
+clutter 0.98x -> 1.01x); 8 and 16 read the same to 0.01, no factor at all (the marks alone) lost
+the room's worst decile (1.21 -> 1.09)."""
 
 DARK_ACCEPTANCE = 0.02
 """Acceptance at most of a cell in which a point's own ray came back black while no ray of its
