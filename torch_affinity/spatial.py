@@ -61,9 +61,10 @@ def share_weights(positions: torch.Tensor, normals: torch.Tensor, size: int) -> 
     x = positions.to(torch.float64).numpy()
     n = torch.nn.functional.normalize(normals.to(torch.float64), dim=1).numpy()
     group = np.arange(P) // size
+    starts = np.arange(0, P, size)
     count = np.bincount(group).astype(np.float64)
-    centre = np.add.reduceat(x, np.arange(0, P, size), axis=0) / count[:, None]
-    mean_n = np.add.reduceat(n, np.arange(0, P, size), axis=0)
+    centre = np.add.reduceat(x, starts, axis=0) / count[:, None]
+    mean_n = np.add.reduceat(n, starts, axis=0)
     mean_n /= np.maximum(np.sqrt((mean_n * mean_n).sum(1)), 1e-12)[:, None]
     d2 = ((x - centre[group]) ** 2).sum(1)
     r2 = np.bincount(group, weights=d2) / count

@@ -522,6 +522,13 @@ def ray_feedback(r, g, hit, emissive, face_radiance, ray_Le, ray_w, ray_wi, ray_
 
 
 @_inline
+def at_settle_check(stats, g, counted, settle_after):
+    """Whether slot ``g``'s round (its ``counted`` candidates, before they are added to its
+    statistics) is the one in which it reaches ``settle_after`` candidates (its settle check)."""
+    return settle_after >= 0 and stats[g, 0] < settle_after and stats[g, 0] + counted[g] >= settle_after
+
+
+@_inline
 def add_to_cells(cells, q, epoch, u, u_pred, inv_a, black):
     """Add a ray's ``u^2 / a``, ``1 / a`` and ``u_pred^2 / a`` to record ``q`` of its point's map
     (emptied first when it is from an earlier gather); ``black``: flag it black (sharing)."""
@@ -651,20 +658,16 @@ def draw_round(
                     vbar = gtot[sg, 0] / gtot[sg, 1]
                 else:
                     lam = 0.0
-            # Every cell's weight sum t is at most the point's total (positive terms, monotone
-            # rounding), its s2 and share at least 0 (so rho >= prior / (total + prior)), and the
-            # group's factor at least kappa / (lam group total + kappa) (a margin covers
-            # rounding), so a >= scale sqrt(f_min prior_m2 prior) / (total + prior): when that
-            # is >= 1 every acceptance of the round is exactly 1 (no map lookup needed).
+            # Without sharing, every cell's weight sum t is at most the point's total (positive
+            # terms, monotone rounding) and its s2 and share at least 0 (so rho >= prior / (total +
+            # prior)), so a >= scale sqrt(prior_m2 prior) / (total + prior) (a margin covers
+            # rounding): when that is >= 1 every acceptance of the round is exactly 1 (no map
+            # lookup needed). With sharing a black cell may still be rejected.
             total_w = stats[g, 4]
             mp = stats[g, 3]
             unseen = 1.0 / clamp(stats[g, 2] / (mp if mp > 1e-300 else 1e-300), MIN_VISIBLE, 1.0) - 1.0
-            f_min = 1.0 - 1e-9
-            if gcells is not None:
-                if lam > 0:
-                    f_min = SHARE_KAPPA / (lam * gtot[sg, 1] + SHARE_KAPPA) * (1.0 - 1e-9)
-            if scale > 0 and gcells is None and scale * math.sqrt(f_min * prior_m2 * prior) / (total_w + prior) >= 1.0:
-                scale = 0.0  # (with sharing a black cell may still be rejected)
+            if scale > 0 and gcells is None and scale * math.sqrt((1.0 - 1e-9) * prior_m2 * prior) / (total_w + prior) >= 1.0:
+                scale = 0.0
             if stats[g, SETTLED] > 0:  # settled: it no longer adapts (a = 1)
                 scale = 0.0
         if budget == CANDIDATES:
@@ -875,7 +878,7 @@ def update_round(
             waits = False
             for g in range(g0, g1):
                 if counted[g] > 0 and stats[g, SETTLED] == 0:
-                    if not (stats[g, 0] < settle_after and stats[g, 0] + counted[g] >= settle_after):
+                    if not at_settle_check(stats, g, counted, settle_after):
                         waits = False
                         break
                     waits = True
@@ -938,7 +941,7 @@ def update_round(
             bw = ray_bw[r]
             u = got * bw
             u_pred = want * bw
-            if not (settle_after >= 0 and stats[g, 0] < settle_after and stats[g, 0] + counted[g] >= settle_after):
+            if not at_settle_check(stats, g, counted, settle_after):
                 add_to_cells(cells, q, current[g], u, u_pred, inv_a, gcells is not None and got <= 0 and want > 0)
             # (else the point may settle at this round's check: its map is filled after it, if needed)
             uu = u * u
