@@ -204,6 +204,47 @@ def test_alternating_samplers_keep_their_workspaces(room, monkeypatch) -> None:
     assert native._kept_bytes == sum(native._workspace_bytes(w) for kept in native._free_workspaces.values() for w in kept)
 
 
+def _lines(a: np.ndarray) -> range:
+    """The cache lines an array's bytes span."""
+    start = a.ctypes.data
+    return range(start // native.CACHE_LINE, (start + max(a.nbytes, 1) - 1) // native.CACHE_LINE + 1)
+
+
+def test_loop_arrays_own_their_cache_lines(room, monkeypatch) -> None:
+    """The arrays the compiled loop writes (per point: sums, counts; per thread: the workspace)
+    and the per-point arrays it reads each start on a cache line and share none with another:
+    which of them the allocator put side by side once decided whether two threads slowed each
+    other down."""
+    P = 1000  # (P, 3) float32 rows end inside a line
+    seen: list[np.ndarray] = []
+    run_groups, give_back = native.K.run_groups, native._give_back
+
+    def recording(*args):
+        seen.extend(a for a in args if isinstance(a, np.ndarray) and a.ndim and a.shape[0] == P)
+        return run_groups(*args)
+
+    def keeping(shape, ws):
+        seen.extend(a for a in vars(ws).values() if isinstance(a, np.ndarray))
+        give_back(shape, ws)
+
+    monkeypatch.setattr(native.K, "run_groups", recording)
+    monkeypatch.setattr(native, "_give_back", keeping)
+    sampler = ta.AffinitySampler(ta.EnvironmentSampler(room.env), share="group")
+    positions = torch.rand(P, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 0.5
+    normals = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64).expand(P, 3).contiguous()
+    ta.gather_irradiance(room.scene(), positions, normals, sampler, 32, seed=1, threads=2)
+    arrays = list({id(a): a for a in seen}.values())
+    assert len(arrays) >= 40  # per point: normals, origins, budgets, ids, weights, sums; two workspaces
+    owner: dict[int, int] = {}
+    for a in arrays:
+        assert a.ctypes.data % native.CACHE_LINE == 0, a.shape
+        for line in _lines(a):
+            assert owner.setdefault(line, id(a)) == id(a), f"an array {a.shape} shares a cache line with another"
+    copy = native._private_copy(positions[:7], np.float32)
+    assert copy.ctypes.data % native.CACHE_LINE == 0 and np.array_equal(copy, positions[:7].numpy().astype(np.float32))
+    assert not native._private((3, 5), np.int64).any()
+
+
 def test_per_point_budgets_and_predicted(room) -> None:
     scene = room.scene()
     budgets = torch.arange(len(room.positions)) % 37 + 1

@@ -174,15 +174,20 @@ def gather_irradiance(
         result.seconds = time.perf_counter() - start_time
         return result
     if isinstance(sampler, AffinitySampler) and sampler.share != "none":
-        # Shared learning: neighbours next to each other, then the gather in that order.
+        # Shared learning: neighbours next to each other, then the gather in that order. (The
+        # permutations use index_select: advanced indexing runs an OpenMP region whose threads
+        # then spin for milliseconds, on the cores the native workers are about to use.)
         order = spatial_order(positions, normals)
+        sorted_positions, sorted_normals = positions.index_select(0, order), normals.index_select(0, order)
         result = _gather_ordered(
-            scene, positions[order], normals[order], sampler, goal[order], cap[order], share_weights(positions[order], normals[order], sampler.rule.share),
+            scene, sorted_positions, sorted_normals, sampler, goal.index_select(0, order), cap.index_select(0, order),
+            share_weights(sorted_positions, sorted_normals, sampler.rule.share),
             ids=order, uniform=None, budget=budget, max_candidates=max_candidates, **options,
         )
         inverse = torch.empty_like(order)
-        inverse[order] = torch.arange(P)
-        result = GatherResult(result.irradiance[inverse], result.variance[inverse], result.traced[inverse], result.candidates[inverse], 0.0)
+        inverse.index_copy_(0, order, torch.arange(P))
+        back = [t.index_select(0, inverse) for t in (result.irradiance, result.variance, result.traced, result.candidates)]
+        result = GatherResult(*back, 0.0)
     else:
         uniform = None if isinstance(rays, torch.Tensor) else int(rays)
         result = _gather_ordered(

@@ -228,41 +228,67 @@ def _announce_compilation() -> None:
             return
 
 
+CACHE_LINE = 64
+"""Bytes of a cache line (x86-64 and most ARM cores)."""
+
+
+def _private(shape: int | tuple[int, ...], dtype: type) -> np.ndarray:
+    """Zeros of ``shape`` and ``dtype`` in cache lines of their own: the array starts on a line
+    and the rest of its last line is padding, so no other array (and no other thread's writes)
+    shares a line with it. Where the allocator happened to put a per-point array used to decide
+    a two-thread gather's time: 18.3 or 23.7 ms for the same work (window room, 1024 points,
+    256 candidates; a copy of the origins placed elsewhere was the only difference)."""
+    count = int(np.prod(shape))
+    nbytes = count * np.dtype(dtype).itemsize
+    padded = -(-max(nbytes, 1) // CACHE_LINE) * CACHE_LINE
+    raw = np.zeros(padded + CACHE_LINE, np.uint8)  # (np.zeros: pages mapped on first write)
+    start = -raw.ctypes.data % CACHE_LINE
+    return raw[start:start + nbytes].view(dtype).reshape(shape)
+
+
+def _private_copy(t: torch.Tensor, dtype: type) -> np.ndarray:
+    """A copy of tensor ``t`` as ``dtype`` in cache lines of its own (:func:`_private`)."""
+    out = _private(tuple(t.shape), dtype)
+    out[...] = t.numpy()
+    return out
+
+
 class _Workspace:
-    """Reusable group buffers (kept between gathers): maps cleared by an epoch bump, ray buffers."""
+    """Reusable group buffers (kept between gathers): maps cleared by an epoch bump, ray buffers,
+    every array in cache lines of its own (:func:`_private`)."""
 
     def __init__(self, group: int, pixels: int, rays: int, share: int = 0) -> None:
-        self.current = np.zeros(group, np.float64)
+        self.current = _private(group, np.float64)
         # Epoch 0 in every record: empty, since a slot's epoch is bumped to 1 or more before use
-        # (and the pages of np.zeros stay untouched until a record is written).
-        self.cells = np.zeros((group * pixels, 5), np.float64)
-        self.stats = np.zeros((group, K.STATS), np.float64)
-        self.ray_slot = np.empty(rays, np.int64)
-        self.ray_o = np.empty((rays, 3), np.float32)
-        self.ray_d = np.empty((rays, 3), np.float32)
-        self.ray_wi = np.empty((rays, 3), np.float64)
-        self.ray_er = np.empty(rays, np.int64)
-        self.ray_ec = np.empty(rays, np.int64)
-        self.ray_w = np.empty(rays, np.float64)
-        self.ray_bw = np.empty(rays, np.float64)
-        self.ray_a = np.empty(rays, np.float64)
-        self.ray_Le = np.empty((rays, 3), np.float32)
-        self.hit = np.empty(rays, np.int32)
-        self.rayhit = np.zeros(K.RAY_WORDS, np.uint32)
-        self.timespec = np.zeros(2, np.int64)
-        self.seconds = np.zeros(3, np.float64)
-        self.active = np.zeros(group, np.bool_)
-        self.pilot_stats = np.zeros((group, K.STATS), np.float64)
-        self.pilot_active = np.zeros(group, np.bool_)
-        self.counted = np.zeros(group, np.int64)
-        self.first_ray = np.zeros(group, np.int64)
-        self.traced_here = np.zeros(group, np.int64)
-        self.check = np.zeros(group, np.int64)
-        self.deferred = np.zeros(group, np.bool_)
+        # (and the pages of the zeros stay untouched until a record is written).
+        self.cells = _private((group * pixels, 5), np.float64)
+        self.stats = _private((group, K.STATS), np.float64)
+        self.ray_slot = _private(rays, np.int64)
+        self.ray_o = _private((rays, 3), np.float32)
+        self.ray_d = _private((rays, 3), np.float32)
+        self.ray_wi = _private((rays, 3), np.float64)
+        self.ray_er = _private(rays, np.int64)
+        self.ray_ec = _private(rays, np.int64)
+        self.ray_w = _private(rays, np.float64)
+        self.ray_bw = _private(rays, np.float64)
+        self.ray_a = _private(rays, np.float64)
+        self.ray_Le = _private((rays, 3), np.float32)
+        self.hit = _private(rays, np.int32)
+        self.rayhit = _private(K.RAY_WORDS, np.uint32)
+        self.timespec = _private(2, np.int64)
+        self.seconds = _private(3, np.float64)
+        self.active = _private(group, np.bool_)
+        self.pilot_stats = _private((group, K.STATS), np.float64)
+        self.pilot_active = _private(group, np.bool_)
+        self.counted = _private(group, np.int64)
+        self.first_ray = _private(group, np.int64)
+        self.traced_here = _private(group, np.int64)
+        self.check = _private(group, np.int64)
+        self.deferred = _private(group, np.bool_)
         groups = -(-group // share) if share else 1
-        self.gcurrent = np.zeros(groups, np.float64)
-        self.gcells = np.zeros((groups * pixels if share else 1, 5), np.float64)
-        self.gtot = np.zeros((groups, 2), np.float64)
+        self.gcurrent = _private(groups, np.float64)
+        self.gcells = _private((groups * pixels if share else 1, 5), np.float64)
+        self.gtot = _private((groups, 2), np.float64)
 
 
 KEPT_WORKSPACE_BYTES = 1 << 26
@@ -346,7 +372,7 @@ class NativeSums:
     @classmethod
     def zeros(cls, P: int) -> NativeSums:
         """Empty sums of ``P`` points."""
-        return cls(np.zeros(P, np.int64), np.zeros((P, 3)), np.zeros((P, 3)), np.zeros((P, 3)), np.zeros(P, np.int64))
+        return cls(_private(P, np.int64), _private((P, 3), np.float64), _private((P, 3), np.float64), _private((P, 3), np.float64), _private(P, np.int64))
 
 
 def _with_pilot_rays(sums: NativeSums, pilot_traced: np.ndarray | None) -> NativeSums:
@@ -404,12 +430,13 @@ def run(
         raise ValueError(f"the native engine cannot run {type(sampler).__name__}; use engine='torch'")
     _announce_compilation()
     P = int(normals.shape[0])
-    normals_np = np.ascontiguousarray(normals.numpy(), np.float64)
-    origins_np = np.ascontiguousarray(origins.numpy(), np.float32)
-    goal_np = np.ascontiguousarray(goal.numpy(), np.int64)
-    limit_np = np.ascontiguousarray(limit.numpy(), np.int64)
+    # The per-point arrays the loop reads and writes, in cache lines of their own (_private).
+    normals_np = _private_copy(normals, np.float64)
+    origins_np = _private_copy(origins, np.float32)
+    goal_np = _private_copy(goal, np.int64)
+    limit_np = _private_copy(limit, np.int64)
     sums = NativeSums.zeros(P)
-    done = np.zeros(P, np.int64)
+    done = _private(P, np.int64)
     if P == 0:
         return sums
 
@@ -452,8 +479,8 @@ def run(
     share = rule.share
     if share:  # groups of whole share groups
         group = max(share, group // share * share)
-    share_np = np.ascontiguousarray(share_weight.numpy(), np.float64) if share else np.zeros(1)
-    ids_np = np.arange(P, dtype=np.int64) if ids is None else np.ascontiguousarray(ids.numpy(), np.int64)
+    share_np = _private_copy(share_weight, np.float64) if share else np.zeros(1)
+    ids_np = _private_copy(torch.arange(P) if ids is None else ids, np.int64)
     # Rounds of a group whose points have all settled (the efficient rule): the base's.
     settled_round = max(round_size, free_round(group, most)) if rule.params[4] >= 0 else round_size
     # A pilot (share="pilot"): every point's first pilot_k candidates of an independent stream,
@@ -461,7 +488,8 @@ def run(
     pilot_k = rule.pilot if share else 0
     if pilot_k:
         pilot_keys = stream_keys(seed ^ SHARE_PILOT_SEED)
-        pilot_goal, pilot_done = np.full(P, pilot_k, np.int64), np.zeros(P, np.int64)
+        pilot_goal, pilot_done = _private(P, np.int64), _private(P, np.int64)
+        pilot_goal[:] = pilot_k
         scratch = NativeSums.zeros(P)
     budget = K.TRACED if traced_budget else K.CANDIDATES
 
