@@ -15,6 +15,7 @@ any group size and thread count; the arithmetic repeats the torch reference's
 from __future__ import annotations
 
 import functools
+import math
 import os
 import sys
 import threading
@@ -238,8 +239,8 @@ def _private(shape: int | tuple[int, ...], dtype: type) -> np.ndarray:
     shares a line with it. Where the allocator happened to put a per-point array used to decide
     a two-thread gather's time: 18.3 or 23.7 ms for the same work (window room, 1024 points,
     256 candidates; a copy of the origins placed elsewhere was the only difference)."""
-    count = int(np.prod(shape))
-    nbytes = count * np.dtype(dtype).itemsize
+    shape = (shape,) if isinstance(shape, int) else shape
+    nbytes = math.prod(shape) * np.dtype(dtype).itemsize
     padded = -(-max(nbytes, 1) // CACHE_LINE) * CACHE_LINE
     raw = np.zeros(padded + CACHE_LINE, np.uint8)  # (np.zeros: pages mapped on first write)
     start = -raw.ctypes.data % CACHE_LINE
