@@ -204,6 +204,27 @@ def test_alternating_samplers_keep_their_workspaces(room, monkeypatch) -> None:
     assert native._kept_bytes == sum(native._workspace_bytes(w) for kept in native._free_workspaces.values() for w in kept)
 
 
+def test_a_worker_keeps_its_workspace_for_all_of_its_tasks(room, monkeypatch) -> None:
+    """A gather cut into many tasks takes one workspace per worker thread, not one per task (a
+    task in another thread's workspace would find its buffers in another core's cache), and
+    gives them all back."""
+    taken = []
+    take = native._take_workspace
+
+    def counting(shape):
+        taken.append(shape)
+        return take(shape)
+
+    monkeypatch.setattr(native, "_take_workspace", counting)
+    monkeypatch.setattr(native, "TASK_CANDIDATES", 1)  # a task per group
+    sampler = ta.AffinitySampler(ta.EnvironmentSampler(room.env))
+    kept = sum(len(v) for v in native._free_workspaces.values())
+    r = ta.gather_irradiance(room.scene(), room.positions, room.normals, sampler, 64, seed=1, threads=2, group_size=8)
+    assert len(room.positions) // 8 >= 8 and 1 <= len(taken) <= 2
+    assert sum(len(v) for v in native._free_workspaces.values()) >= kept  # given back
+    assert_same(r, ta.gather_irradiance(room.scene(), room.positions, room.normals, sampler, 64, seed=1, threads=1, group_size=8))
+
+
 def _lines(a: np.ndarray) -> range:
     """The cache lines an array's bytes span."""
     start = a.ctypes.data

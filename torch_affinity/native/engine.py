@@ -514,56 +514,70 @@ def run(
     else:  # never read
         pilot_args = (0, keys, goal_np, done, sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced)
 
+    held: dict[int, _Workspace] = {}  # each worker thread's workspace, for all of its tasks
+
     def run_points(begin: int, end: int) -> None:
         """Run the groups of points ``begin`` to ``end`` (whole groups) on this thread, in calls
-        of the compiled loop of about :data:`CALL_CANDIDATES` candidates each."""
-        ws = _take_workspace(ws_shape)
-        try:
-            ws.seconds[:] = 0.0
-            # Without shared learning the kernels get Nones (compiled without its branches).
-            shared = (share, share_np, ws.gcells, ws.gtot, ws.gcurrent) if share else (0, None, None, None, None)
-            position, fresh, reported = begin, True, 0
-            while position < end:
-                if stop.is_set():  # another worker failed, or the caller was interrupted
-                    return
-                code = K.run_groups(
-                    position, end, group, fresh, CALL_CANDIDATES, round_size, settled_round, all_points, ws.active, budget, goal_np, limit_np, done,
-                    normals_np, origins_np, ids_np, seq_kind, keys, halton_table, base.kind, base.fraction,
-                    marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
-                    *prod,
-                    rule.kind, ws.current, ws.cells, ws.stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
-                    *shared,
-                    ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
-                    not emissive,
-                    sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, ws.traced_here, ws.check, ws.deferred,
-                    *pilot_args, ws.pilot_stats, ws.pilot_active,
-                    emissive, face_radiance, scene_ptr, occluded1, intersect1, ws.hit, ws.rayhit, timed, clock, ws.timespec, ws.seconds,
-                )
-                if code == -1:
-                    raise RuntimeError("internal error: an acceptance probability is not in (0, 1]; please report it")
-                if code == -2:
-                    raise ValueError("ratings must be finite and non-negative")
-                position, fresh = code >> 1, not (code & 1)
-                if progress is not None:
-                    total = int(sums.traced[begin:end].sum() if traced_budget else sums.count[begin:end].sum())
-                    progress(total - reported)
-                    reported = total
-            if timings is not None:
-                with lock:
-                    for key, seconds in zip(("draw", "trace", "update"), ws.seconds):
-                        timings[key] = timings.get(key, 0.0) + float(seconds)
-        finally:
-            _give_back(ws_shape, ws)
+        of the compiled loop of about :data:`CALL_CANDIDATES` candidates each, in the thread's
+        workspace (the same for all of its tasks: its buffers stay in this core's cache)."""
+        ws = held.get(threading.get_ident())
+        if ws is None:
+            ws = held[threading.get_ident()] = _take_workspace(ws_shape)
+        ws.seconds[:] = 0.0
+        # Without shared learning the kernels get Nones (compiled without its branches).
+        shared = (share, share_np, ws.gcells, ws.gtot, ws.gcurrent) if share else (0, None, None, None, None)
+        position, fresh, reported = begin, True, 0
+        while position < end:
+            if stop.is_set():  # another worker failed, or the caller was interrupted
+                return
+            code = K.run_groups(
+                position, end, group, fresh, CALL_CANDIDATES, round_size, settled_round, all_points, ws.active, budget, goal_np, limit_np, done,
+                normals_np, origins_np, ids_np, seq_kind, keys, halton_table, base.kind, base.fraction,
+                marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
+                *prod,
+                rule.kind, ws.current, ws.cells, ws.stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
+                *shared,
+                ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
+                not emissive,
+                sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, ws.traced_here, ws.check, ws.deferred,
+                *pilot_args, ws.pilot_stats, ws.pilot_active,
+                emissive, face_radiance, scene_ptr, occluded1, intersect1, ws.hit, ws.rayhit, timed, clock, ws.timespec, ws.seconds,
+            )
+            if code == -1:
+                raise RuntimeError("internal error: an acceptance probability is not in (0, 1]; please report it")
+            if code == -2:
+                raise ValueError("ratings must be finite and non-negative")
+            position, fresh = code >> 1, not (code & 1)
+            if progress is not None:
+                total = int(sums.traced[begin:end].sum() if traced_budget else sums.count[begin:end].sum())
+                progress(total - reported)
+                reported = total
+        if timings is not None:
+            with lock:
+                for key, seconds in zip(("draw", "trace", "update"), ws.seconds):
+                    timings[key] = timings.get(key, 0.0) + float(seconds)
 
     threads = max(1, int(threads or os.cpu_count() or 1))
     groups = -(-P // group)
     per_task = group * max(1, min(-(-groups // (TASKS_PER_THREAD * threads)), TASK_CANDIDATES // (group * most)))  # whole groups
     tasks = [(b, min(P, b + per_task)) for b in range(0, P, per_task)]
     stop = threading.Event()
-    if threads == 1 or len(tasks) == 1:
-        run_points(0, P)
-        return _with_pilot_rays(sums, scratch.traced if pilot_k else None)
-    futures = [_pool(threads).submit(run_points, b, e) for b, e in tasks]
+    try:
+        if threads == 1 or len(tasks) == 1:
+            run_points(0, P)
+        else:
+            _run_tasks(_pool(threads), run_points, tasks, stop)
+    finally:  # (no worker uses them any more)
+        for ws in held.values():
+            _give_back(ws_shape, ws)
+    return _with_pilot_rays(sums, scratch.traced if pilot_k else None)
+
+
+def _run_tasks(pool: ThreadPoolExecutor, run_points, tasks: list[tuple[int, int]], stop: threading.Event) -> None:
+    """Run ``run_points(begin, end)`` of every task on ``pool`` and wait for all of them; on an
+    error or Ctrl-C, tell the others to stop (``stop``) and wait for those already running (the
+    arrays they write are the gather's) before raising it."""
+    futures = [pool.submit(run_points, b, e) for b, e in tasks]
     try:
         for future in futures:
             future.result()
@@ -571,11 +585,10 @@ def run(
         stop.set()
         for future in futures:
             future.cancel()
-        for future in futures:  # (the arrays they write are this gather's: wait for them)
+        for future in futures:
             if not future.cancelled():
                 try:
                     future.result()
                 except BaseException:
                     pass
         raise
-    return _with_pilot_rays(sums, scratch.traced if pilot_k else None)
