@@ -237,8 +237,9 @@ def _private(shape: int | tuple[int, ...], dtype: type) -> np.ndarray:
     """Zeros of ``shape`` and ``dtype`` in cache lines of their own: the array starts on a line
     and the rest of its last line is padding, so no other array (and no other thread's writes)
     shares a line with it. Where the allocator happened to put a per-point array used to decide
-    a two-thread gather's time: 18.3 or 23.7 ms for the same work (window room, 1024 points,
-    256 candidates; a copy of the origins placed elsewhere was the only difference)."""
+    a two-thread gather's time: 19.7 or 23.7 ms for the same work (window room, 1024 points,
+    256 candidates; a copy of the origins placed elsewhere was the only difference), 18.3 ms with
+    every array in lines of its own."""
     shape = (shape,) if isinstance(shape, int) else shape
     nbytes = math.prod(shape) * np.dtype(dtype).itemsize
     padded = -(-max(nbytes, 1) // CACHE_LINE) * CACHE_LINE
