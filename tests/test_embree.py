@@ -43,11 +43,12 @@ SCENES = {
 
 @pytest.mark.parametrize("name", list(SCENES))
 def test_native_scene_answers_as_embreex(name: str) -> None:
-    """50,000 rays through each scene, from inside, outside and on its surfaces' scale: every
-    OCCLUDED answer and every closest triangle equal embreex's (both outcomes well represented)."""
+    """50,003 rays through each scene, from inside, outside and on its surfaces' scale: every
+    OCCLUDED answer (packets of 8 rays of different origins, the last one partial) and every
+    closest triangle equal embreex's (both outcomes well represented)."""
     make, centre, spread = SCENES[name]
     scene = make()
-    o, d = random_rays(50_000, 3, centre, spread)
+    o, d = random_rays(50_003, 3, centre, spread)
     occluded = scene.occluded(torch.from_numpy(o), torch.from_numpy(d)).numpy()
     ours = native_trace(scene, o, d, emissive=False)
     np.testing.assert_array_equal(ours, occluded - 1)  # Scene.occluded: 1 hit, 0 free
@@ -113,7 +114,7 @@ def test_no_scene_traces_nothing() -> None:
     """Without occluders (scene 0) every ray is free and no Embree function is called."""
     o, d = random_rays(10, 1, (0.0, 0.0, 0.0), 1.0)
     hit = np.zeros(10, np.int32)
-    K.trace_rays(10, o, d, hit, False, 0, E.NO_RAYS, E.NO_RAYS, np.zeros(K.RAY_WORDS, np.uint32), None)
+    K.trace_rays(10, o, d, hit, False, 0, E.NO_PACKETS, E.NO_RAYS, np.zeros(K.RAY_WORDS, np.uint32), None)
     assert (hit == -1).all()
 
 
