@@ -164,6 +164,27 @@ def test_spatial_order_and_weights() -> None:
     assert share_weights(pos[:1], nrm[:1], 16)[0] == 0.0
 
 
+def test_share_weights_follow_their_formula() -> None:
+    """The compiled weights against the formula written out per group in torch, for groups of
+    16 and a last group of 8, normals of any length."""
+    g = torch.Generator().manual_seed(1)
+    pos = torch.rand(40, 3, generator=g, dtype=torch.float64) * 3.0
+    nrm = torch.randn(40, 3, generator=g, dtype=torch.float64) * 2.0 + torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
+    expected = torch.zeros(40, dtype=torch.float64)
+    for g0 in range(0, 40, 16):
+        x, n = pos[g0:g0 + 16], torch.nn.functional.normalize(nrm[g0:g0 + 16], dim=1)
+        mean_n = torch.nn.functional.normalize(n.sum(0), dim=0)
+        d2 = ((x - x.mean(0)) ** 2).sum(1)
+        expected[g0:g0 + 16] = (n @ mean_n).clamp_min(0.0) ** 2 * torch.exp(-d2 / (2.0 * d2.mean()))
+    torch.testing.assert_close(share_weights(pos, nrm, 16), expected, rtol=1e-12, atol=0.0)
+    assert share_weights(pos, nrm, 16).std() > 0.1  # the weights differ: the test can tell
+    up, down = (torch.tensor([0.0, 0.0, z], dtype=torch.float64) for z in (1.0, -1.0))
+    assert torch.equal(spatial_order(pos, up.expand(40, 3)), spatial_order(pos, down.expand(40, 3)))  # one class each: one Morton order
+    mixed = torch.where((torch.arange(40) % 2 == 0)[:, None], up, down)
+    o = spatial_order(pos, mixed)
+    assert bool((mixed[o[:20], 2] == mixed[o[0], 2]).all())  # a normal class together, before the other
+
+
 def test_sharing_is_refused_for_the_paper_rule() -> None:
     env = ta.EnvironmentMap.constant(1.0, 8)
     with pytest.raises(ValueError, match="efficient rule"):
