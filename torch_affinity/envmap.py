@@ -177,8 +177,13 @@ class EnvironmentMap:
         return not bool(self.radiance.any())
 
     def to_map(self, wi: torch.Tensor) -> torch.Tensor:
-        """World directions (N, 3) to map-frame directions (N, 3), same dtype."""
-        return wi @ self.to_world.to(wi.dtype)
+        """World directions (N, 3) to map-frame directions (N, 3), same dtype.
+
+        The row-vector product ``wi @ to_world`` written out, in the native kernels' order of
+        sums: a BLAS call would start OpenMP threads that then spin for milliseconds on the
+        cores a native gather is about to use."""
+        R = self.to_world.to(wi.dtype)
+        return wi[:, 0:1] * R[0] + wi[:, 1:2] * R[1] + wi[:, 2:3] * R[2]
 
     def pixel_index(self, wi: torch.Tensor) -> torch.Tensor:
         """Flat pixel index ``row * W + col`` (N,) int64 of world directions (N, 3).
