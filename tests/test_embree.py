@@ -114,7 +114,7 @@ def test_no_scene_traces_nothing() -> None:
     """Without occluders (scene 0) every ray is free and no Embree function is called."""
     o, d = random_rays(10, 1, (0.0, 0.0, 0.0), 1.0)
     hit = np.zeros(10, np.int32)
-    K.trace_rays(10, o, d, hit, False, 0, E.NO_PACKETS, E.NO_RAYS, np.zeros(K.RAY_WORDS, np.uint32), None)
+    K.trace_rays(10, o, d, hit, False, 0, E.NO_PACKETS, E.NO_PACKETS, np.zeros(K.RAY_WORDS, np.uint32), None)
     assert (hit == -1).all()
 
 

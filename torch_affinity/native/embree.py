@@ -1,8 +1,8 @@
 """Embree's C API for the native loop: the library embreex loads, called from compiled code.
 
 The native engine traces its rays inside its compiled round loop (no Python, no GIL between
-rounds), through Embree's queries ``rtcOccluded8`` (packets of 8 rays) and ``rtcIntersect1`` handed to
-Numba as ctypes function pointers. :class:`EmbreeScene` builds its own Embree scene of a
+rounds), through Embree's packet queries ``rtcOccluded8`` and ``rtcIntersect8`` (8 rays a call) handed
+to Numba as ctypes function pointers. :class:`EmbreeScene` builds its own Embree scene of a
 :class:`~torch_affinity.scene.Scene`'s triangles, with the settings embreex uses (robust
 traversal; rays from tnear 0 to tfar 1e37, full mask), so it answers every query as the
 Scene's embreex queries do, which the torch engine uses (the engines' agreement tests check
@@ -20,11 +20,9 @@ import threading
 
 import numpy as np
 
-RAY_FUNCTION = ctypes.CFUNCTYPE(None, ctypes.c_size_t, ctypes.c_size_t, ctypes.c_size_t)
-"""``rtcOccluded1`` / ``rtcIntersect1``: (scene, ray or ray-hit, arguments), every pointer an integer."""
-
 PACKET_FUNCTION = ctypes.CFUNCTYPE(None, ctypes.c_size_t, ctypes.c_size_t, ctypes.c_size_t, ctypes.c_size_t)
-"""``rtcOccluded8``: (valid mask, scene, 8-ray packet, arguments), every pointer an integer."""
+"""``rtcOccluded8`` / ``rtcIntersect8``: (valid mask, scene, 8-ray packet or ray-hit packet,
+arguments), every pointer an integer."""
 
 CLOCK_FUNCTION = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_int, ctypes.c_size_t)
 """``clock_gettime``: (clock id, timespec pointer)."""
@@ -100,20 +98,13 @@ def library() -> ctypes.CDLL:
         return lib
 
 
-def _function(lib: ctypes.CDLL, name: str, kind=RAY_FUNCTION):
+def _function(lib: ctypes.CDLL, name: str, kind):
     return kind(ctypes.cast(getattr(lib, name), ctypes.c_void_p).value)
-
-
-def _no_rays(scene: int, ray: int, args: int) -> None:  # pragma: no cover - never called
-    raise AssertionError("no scene: no ray is traced")
 
 
 def _no_packets(valid: int, scene: int, ray: int, args: int) -> None:  # pragma: no cover - never called
     raise AssertionError("no scene: no ray is traced")
 
-
-NO_RAYS = RAY_FUNCTION(_no_rays)
-"""A ray function of the right type for a gather without occluders (never called)."""
 
 NO_PACKETS = PACKET_FUNCTION(_no_packets)
 """A packet function of the right type for a gather without occluders (never called)."""
@@ -134,8 +125,7 @@ class EmbreeScene:
 
     Attributes:
         scene: the ``RTCScene`` pointer, as an integer.
-        occluded8: ``rtcOccluded8`` (:data:`PACKET_FUNCTION`); intersect1: ``rtcIntersect1``
-            (:data:`RAY_FUNCTION`).
+        occluded8, intersect8: ``rtcOccluded8`` and ``rtcIntersect8`` (:data:`PACKET_FUNCTION`).
 
     Raises:
         RuntimeError: the library is missing, or Embree reports an error while building.
@@ -169,7 +159,7 @@ class EmbreeScene:
         if error:
             raise RuntimeError(f"Embree failed to build the scene (error {error})")
         self.occluded8 = _function(lib, "rtcOccluded8", PACKET_FUNCTION)
-        self.intersect1 = _function(lib, "rtcIntersect1")
+        self.intersect8 = _function(lib, "rtcIntersect8", PACKET_FUNCTION)
 
     def query(self, origins: np.ndarray, directions: np.ndarray, closest: bool = False) -> np.ndarray:
         """The native loop's answers for rays (N, 3) float32 (its compiled ``trace_rays``, on
@@ -179,7 +169,7 @@ class EmbreeScene:
 
         hit = np.empty(len(origins), np.int32)
         kernels.trace_rays(
-            len(origins), origins, directions, hit, closest, self.scene, self.occluded8, self.intersect1, np.zeros(kernels.RAY_WORDS, np.uint32), None
+            len(origins), origins, directions, hit, closest, self.scene, self.occluded8, self.intersect8, np.zeros(kernels.RAY_WORDS, np.uint32), None
         )
         return hit
 
@@ -193,7 +183,7 @@ class EmbreeScene:
         hit = np.empty(len(origins), np.int32)
         distance = np.full(len(origins), kernels.FAR, np.float32)
         kernels.trace_rays(
-            len(origins), origins, directions, hit, True, self.scene, self.occluded8, self.intersect1, np.zeros(kernels.RAY_WORDS, np.uint32), distance
+            len(origins), origins, directions, hit, True, self.scene, self.occluded8, self.intersect8, np.zeros(kernels.RAY_WORDS, np.uint32), distance
         )
         return hit, distance
 

@@ -497,12 +497,12 @@ def run(
 
     if scene is None:
         emissive, face_radiance = False, np.zeros((1, 3), np.float32)
-        scene_ptr, occluded8, intersect1 = 0, E.NO_PACKETS, E.NO_RAYS
+        scene_ptr, occluded8, intersect8 = 0, E.NO_PACKETS, E.NO_PACKETS
     else:
         emissive = scene.emissive
         face_radiance = np.ascontiguousarray(scene._face_radiance.numpy(), np.float32)
         embree = scene.native_embree()
-        scene_ptr, occluded8, intersect1 = embree.scene, embree.occluded8, embree.intersect1
+        scene_ptr, occluded8, intersect8 = embree.scene, embree.occluded8, embree.intersect8
     timed = timings is not None
     clock = E.clock()
     lock = threading.Lock()
@@ -542,7 +542,7 @@ def run(
                 not emissive,
                 sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, ws.traced_here, ws.check, ws.deferred,
                 *pilot_args, ws.pilot_stats, ws.pilot_active,
-                emissive, face_radiance, scene_ptr, occluded8, intersect1, ws.hit, ws.rayhit, timed, clock, ws.timespec, ws.seconds,
+                emissive, face_radiance, scene_ptr, occluded8, intersect8, ws.hit, ws.rayhit, timed, clock, ws.timespec, ws.seconds,
             )
             if code == -1:
                 raise RuntimeError("internal error: an acceptance probability is not in (0, 1]; please report it")

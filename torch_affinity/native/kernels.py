@@ -1040,54 +1040,42 @@ def update_round(
 
 
 PACKET = 8
-"""Rays per occlusion query (``rtcOccluded8``): consecutive rays of a round, mostly one point's
-(one origin), cost 12-22% less a ray than single-ray queries (window room, sphere shadow,
-clutter: 82.6 -> 64.0, 87.1 -> 77.0, 100.8 -> 85.9 ns), with the same answers; 16 cost more."""
+"""Rays per Embree query (``rtcOccluded8``, ``rtcIntersect8``): consecutive rays of a round,
+mostly one point's (one origin), cost 12-22% less a ray than single-ray queries (occlusion in
+the window room, sphere shadow, clutter: 82.6 -> 64.0, 87.1 -> 77.0, 100.8 -> 85.9 ns), with
+the same answers; 16 cost more."""
 
-RAY_WORDS = 128
-"""32-bit words of the ray scratch buffer: a 16-byte aligned ``RTCRayHit`` (80 bytes), or a
-32-byte aligned ``RTCRay8`` (12 x 8 words) and its valid mask (8 words), fit."""
+RAY_WORDS = 192
+"""32-bit words of the ray scratch buffer: a 32-byte aligned ``RTCRayHit8`` (the ray's 12 x 8
+words, the hit's 9 x 8 with one instance level and its instance primitives) and the packet's
+valid mask (8 words) fit."""
 
 NO_HIT = 0xFFFFFFFF  # RTC_INVALID_GEOMETRY_ID
 FAR = 1e37  # the far end of every ray, as embreex sets it
 
 
 @_inline
-def trace_rays(n, ray_o, ray_d, hit, emissive, scene, occluded8, intersect1, rayhit, distance):
-    """Trace the round's ``n`` rays with Embree into ``hit`` (int32): OCCLUDED (``rtcOccluded8``,
-    :data:`PACKET` consecutive rays a query) 0 hit and -1 free, INTERSECT (``rtcIntersect1``) the
-    primitive id or -1 (embreex's convention), and -1 for every ray without a scene (``scene``
-    0). ``rayhit``: (:data:`RAY_WORDS`,) uint32 scratch. ``distance``: None, or (n,) float32 for
-    INTERSECT's hit distances (:data:`FAR` on a miss)."""
+def trace_rays(n, ray_o, ray_d, hit, emissive, scene, occluded8, intersect8, rayhit, distance):
+    """Trace the round's ``n`` rays with Embree into ``hit`` (int32), :data:`PACKET` consecutive
+    rays a query: OCCLUDED (``rtcOccluded8``) 0 hit and -1 free, INTERSECT (``rtcIntersect8``,
+    with ``emissive``) the primitive id or -1 (embreex's convention), and -1 for every ray
+    without a scene (``scene`` 0). ``rayhit``: (:data:`RAY_WORDS`,) uint32 scratch.
+    ``distance``: None, or (n,) float32 for INTERSECT's hit distances (:data:`FAR` on a miss)."""
     if scene == 0:
         for r in range(n):
             hit[r] = -1
         return
+    # RTCRayHit8: the ray's 12 arrays of 8 (origin x, y, z, tnear, direction x, y, z, time,
+    # tfar, mask, id, flags), then the hit's (normal x, y, z, u, v, primID, geomID, instID,
+    # instPrimID: INTERSECT only); then the valid mask (-1 valid, 0 not).
+    W = PACKET
     base = rayhit.ctypes.data
-    if emissive:
-        address = (base + 15) // 16 * 16
-        w = (address - base) // 4
-        words = rayhit[w:w + 20]
-        f = words.view(np.float32)
-        for r in range(n):
-            f[0], f[1], f[2], f[3] = ray_o[r, 0], ray_o[r, 1], ray_o[r, 2], 0.0
-            f[4], f[5], f[6], f[7] = ray_d[r, 0], ray_d[r, 1], ray_d[r, 2], 0.0
-            f[8] = FAR
-            words[9], words[10], words[11] = MASK32, 0, 0  # mask, id, flags
-            words[17], words[18], words[19] = NO_HIT, NO_HIT, NO_HIT  # primID, geomID, instID
-            intersect1(scene, address, 0)
-            hit[r] = -1 if words[17] == NO_HIT else np.int32(words[17])
-            if distance is not None:
-                distance[r] = f[8]
-        return
-    # RTCRay8: 12 arrays of 8 (origin x, y, z, tnear, direction x, y, z, time, tfar, mask, id,
-    # flags), then the valid mask (-1 valid, 0 not).
     address = (base + 31) // 32 * 32
     w = (address - base) // 4
-    W = PACKET
-    words = rayhit[w:w + 13 * W]
+    words = rayhit[w:w + 22 * W]
     f = words.view(np.float32)
     valid = words.view(np.int32)
+    mask_at = 21 * W if emissive else 12 * W
     for start in range(0, n, W):
         m = min(W, n - start)
         for k in range(W):
@@ -1097,12 +1085,22 @@ def trace_rays(n, ray_o, ray_d, hit, emissive, scene, occluded8, intersect1, ray
                 f[4 * W + k], f[5 * W + k], f[6 * W + k], f[7 * W + k] = ray_d[r, 0], ray_d[r, 1], ray_d[r, 2], 0.0
                 f[8 * W + k] = FAR
                 words[9 * W + k], words[10 * W + k], words[11 * W + k] = MASK32, 0, 0
-                valid[12 * W + k] = -1
+                if emissive:
+                    words[17 * W + k], words[18 * W + k], words[19 * W + k] = NO_HIT, NO_HIT, NO_HIT  # primID, geomID, instID
+                valid[mask_at + k] = -1
             else:
-                valid[12 * W + k] = 0
-        occluded8(address + 48 * W, scene, address, 0)
-        for k in range(m):
-            hit[start + k] = 0 if f[8 * W + k] < 0.0 else -1  # Embree sets tfar to -inf on a hit
+                valid[mask_at + k] = 0
+        if emissive:
+            intersect8(address + 4 * mask_at, scene, address, 0)
+            for k in range(m):
+                prim = words[17 * W + k]
+                hit[start + k] = -1 if words[18 * W + k] == NO_HIT else np.int32(prim)
+                if distance is not None:
+                    distance[start + k] = f[8 * W + k]
+        else:
+            occluded8(address + 4 * mask_at, scene, address, 0)
+            for k in range(m):
+                hit[start + k] = 0 if f[8 * W + k] < 0.0 else -1  # Embree sets tfar to -inf on a hit
 
 
 @_inline
@@ -1123,7 +1121,7 @@ def run_groups(
     ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark,
     count, shift, sum1, sum2, n_traced, traced_buffer, check, deferred,
     pilot_K, pilot_keys, pilot_goal, pilot_done, p_count, p_shift, p_sum1, p_sum2, p_traced, pilot_stats, pilot_active,
-    emissive, face_radiance, scene, occluded8, intersect1, hit, rayhit, timed, clock, timespec, seconds,
+    emissive, face_radiance, scene, occluded8, intersect8, hit, rayhit, timed, clock, timespec, seconds,
 ):
     """The groups of ``group`` consecutive points from point ``begin`` to ``end``, one after the
     other, each through all of its rounds with no return to Python: draw (:func:`draw_round`),
@@ -1144,7 +1142,7 @@ def run_groups(
             point, their keys, goal and counters (P,), their scratch sums, per-slot stats (all
             settled: a = 1) and active flags; the pilot is one round before a group's first,
             whose rays only fill the group's shared map.
-        emissive, face_radiance, scene, occluded8, intersect1, rayhit: the trace, as in
+        emissive, face_radiance, scene, occluded8, intersect8, rayhit: the trace, as in
             :func:`trace_rays` and :func:`update_round`; hit: (rays,) int32 scratch.
         timed: add the seconds of the three passes to ``seconds`` ((3,) float64), read with
             ``clock`` (``clock_gettime``) into ``timespec`` ((2,) int64 scratch).
@@ -1216,7 +1214,7 @@ def run_groups(
         if n < 0:
             return -1
         t1 = now(clock, timespec) if clocked else 0.0
-        trace_rays(n, ray_o, ray_d, hit, emissive, scene, occluded8, intersect1, rayhit, None)
+        trace_rays(n, ray_o, ray_d, hit, emissive, scene, occluded8, intersect8, rayhit, None)
         t2 = now(clock, timespec) if clocked else 0.0
         still = update_round(
             points, act, bud, gl, lim, n, hit, emissive, face_radiance,
