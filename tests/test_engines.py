@@ -258,6 +258,8 @@ def test_loop_arrays_own_their_cache_lines(room, monkeypatch) -> None:
     assert len(arrays) >= 40  # per point: normals, origins, budgets, ids, weights, sums; two workspaces
     owner: dict[int, int] = {}
     for a in arrays:
+        # A view of a padded byte buffer of its own (so not aligned by the allocator's luck).
+        assert a.base is not None and a.base.dtype == np.uint8 and a.base.nbytes >= a.nbytes + native.CACHE_LINE, a.shape
         assert a.ctypes.data % native.CACHE_LINE == 0, a.shape
         for line in _lines(a):
             assert owner.setdefault(line, id(a)) == id(a), f"an array {a.shape} shares a cache line with another"

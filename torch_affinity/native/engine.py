@@ -169,7 +169,7 @@ def _product_arrays(sampler: ProductSampler | None, normals: torch.Tensor) -> tu
     tables = (t.coarse_rows, t.coarse_cols, t.fine_rows, t.fine_cols)
     shape = np.array([t.bins, t.cell_rows, t.cell_cols, t.fine_rows.bins, t.fine_cols.bins, *(x.buckets for x in tables)], np.int64)
     arrays = [a for x in tables for a in (x.cdf, x.guide)] + [t.row_start, t.col_start, t.bin_total, t.pixel_cell, t.pixel_ratio]
-    return (np.ascontiguousarray(sampler.bin(normals).numpy()), shape, *(np.ascontiguousarray(a.numpy()) for a in arrays))
+    return (_private_copy(sampler.bin(normals), np.int64), shape, *(np.ascontiguousarray(a.numpy()) for a in arrays))
 
 
 def work_sizes(group_size: int, points: int, most: int, round_size: int | None, pixels: int) -> tuple[int, int]:
@@ -509,7 +509,7 @@ def run(
     buffer_round = max(settled_round, pilot_k)
 
     ws_shape = (group, pixels, group * buffer_round, share)
-    all_points = np.arange(P, dtype=np.int64)
+    all_points = _private_copy(torch.arange(P), np.int64)
     if pilot_k:
         pilot_args = (pilot_k, pilot_keys, pilot_goal, pilot_done, scratch.count, scratch.shift, scratch.sum1, scratch.sum2, scratch.traced)
     else:  # never read
