@@ -24,8 +24,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import threading
 import time
 
+import numpy as np
 import torch
 
 import torch_affinity as ta
@@ -65,8 +67,9 @@ BASE_OF = {
 """Each adaptive sampler and its base (ratios at equal time and at equal traced rays)."""
 
 
-def ray_cost(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, base, rays: int = 256) -> float:
-    """Seconds per traced ray of raw pooled Embree OCCLUDED queries on the base sampler's rays."""
+def ray_cost(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, base, rays: int = 256, threads: int = 2) -> float:
+    """Seconds per traced ray of the native engine's own Embree OCCLUDED queries (packets of 8, as
+    a gather traces them) on the base sampler's rays, point by point, on ``threads`` threads."""
     if scene is None:
         return 0.0
     P = len(pos)
@@ -74,12 +77,18 @@ def ray_cost(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, base,
     n = nrm.to(torch.float64).repeat_interleave(rays, 0)
     rec = base.sample(u, n)
     keep = rec.weight > 0
-    o = ta.offset_origins(pos, nrm).repeat_interleave(rays, 0)[keep].contiguous()
-    d = rec.wi[keep].to(torch.float32).contiguous()
+    o = ta.offset_origins(pos, nrm).repeat_interleave(rays, 0)[keep].numpy()
+    d = rec.wi[keep].to(torch.float32).numpy()
+    embree = scene.native_embree()
+    parts = [(np.ascontiguousarray(a), np.ascontiguousarray(b)) for a, b in zip(np.array_split(o, threads), np.array_split(d, threads))]
     best = float("inf")
     for _ in range(3):
+        workers = [threading.Thread(target=embree.query, args=part) for part in parts]
         t = time.perf_counter()
-        scene.occluded(o, d)
+        for w in workers:
+            w.start()
+        for w in workers:
+            w.join()
         best = min(best, time.perf_counter() - t)
     return best / max(int(keep.sum()), 1)
 
@@ -138,9 +147,10 @@ def run(args: argparse.Namespace) -> dict:
         pos, nrm = built.positions, built.normals
         ref, ref_var, ref_name = reference(scene, pos, nrm, built.env, args.reference)
         # Cost of a candidate of the affinity sampler relative to one traced ray: the ray cost is
-        # raw pooled Embree on the base's rays (best of 3); the candidate cost is the rest of a gather.
+        # the engine's own Embree queries on the base's rays (2 threads, best of 3); the candidate
+        # cost is the rest of a gather.
         aff = ta.AffinitySampler(ta.EnvironmentSampler(built.env), candidate_cost=args.candidate_cost)
-        c_ray = ray_cost(scene, pos, nrm, ta.EnvironmentSampler(built.env))
+        c_ray = ray_cost(scene, pos, nrm, ta.EnvironmentSampler(built.env), threads=args.threads or os.cpu_count() or 1)
         opts = dict(engine=args.engine, threads=args.threads)
         first = ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1, **opts).seconds  # warm-up (loads the engine)
         wet = min((ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1, **opts) for _ in range(3)), key=lambda r: r.seconds)
