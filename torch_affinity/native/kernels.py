@@ -645,6 +645,7 @@ def draw_round(
         scale = 0.0
         prior_m2 = 0.0
         inv_pred = 0.0
+        a_empty = 1.0
         lam = 0.0
         vbar = 1.0
         sg = 0
@@ -670,6 +671,10 @@ def draw_round(
                 scale = 0.0
             if stats[g, SETTLED] > 0:  # settled: it no longer adapts (a = 1)
                 scale = 0.0
+            if scale > 0:
+                # efficient_acceptance of an empty record (s2 = t = share = 0, so rho = 1 and no
+                # guard), the same operations: bit for bit.
+                a_empty = clamp(scale * math.sqrt(prior_m2 / prior), floor_, 1.0)
         if budget == CANDIDATES:
             remaining = goal[p] - start
             k_max = K if K < remaining else remaining
@@ -752,6 +757,8 @@ def draw_round(
                     q = map_record(g, 0, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
                     if q == last_q:  # the maps change only between rounds: the same acceptance
                         a = last_a
+                    elif gcells is None and cells[q, 0] != current[g]:
+                        a = a_empty  # a cell with no ray yet: the point's one value this round
                     else:
                         pm2 = prior_m2
                         qg = 0
