@@ -482,7 +482,6 @@ def run(
     if share:  # groups of whole share groups
         group = max(share, group // share * share)
     share_np = _private_copy(share_weight, np.float64) if share else np.zeros(1)
-    ids_np = _private_copy(torch.arange(P) if ids is None else ids, np.int64)
     # Rounds of a group whose points have all settled (the efficient rule): the base's.
     settled_round = max(round_size, free_round(group, most)) if rule.params[4] >= 0 else round_size
     # A pilot (share="pilot"): every point's first pilot_k candidates of an independent stream,
@@ -510,6 +509,7 @@ def run(
 
     ws_shape = (group, pixels, group * buffer_round, share)
     all_points = _private_copy(torch.arange(P), np.int64)
+    ids_np = all_points if ids is None else _private_copy(ids, np.int64)  # (read-only, both)
     if pilot_k:
         pilot_args = (pilot_k, pilot_keys, pilot_goal, pilot_done, scratch.count, scratch.shift, scratch.sum1, scratch.sum2, scratch.traced)
     else:  # never read

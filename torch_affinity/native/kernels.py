@@ -449,9 +449,12 @@ def add_to_group(gcells, gtot, gcurrent, sg, qg, v, w):
 
 
 @_inline
-def ray_to_group(gcells, gtot, gcurrent, sg, qg, local, v, inv_a, got, want, pixels_per_slot, h):
-    """A ray into its group ``sg``'s map (record ``qg``, cell ``local``): its visibility ``v``
-    weighted ``inv_a``, and the lit (:func:`mark_lit`) or black mark of its cell."""
+def ray_to_group(gcells, gtot, gcurrent, g, q, share, v, inv_a, got, want, pixels_per_slot, h):
+    """A ray of slot ``g`` (its record ``q`` in the slot's map) into its share group's map: its
+    visibility ``v`` weighted ``inv_a``, and the lit (:func:`mark_lit`) or black mark of its cell."""
+    sg = g // share
+    local = q - g * pixels_per_slot
+    qg = sg * pixels_per_slot + local
     add_to_group(gcells, gtot, gcurrent, sg, qg, v, inv_a)
     if got > 0 and gcells[qg, 3] != 2.0:  # (2: this cell's neighbourhood is marked already)
         mark_lit(gcells, gcurrent, sg, sg * pixels_per_slot, local, h)
@@ -490,6 +493,13 @@ def ratio(got, want):
 
 
 @_inline
+def visibility(got, want):
+    """The ray's visibility for the efficient rule: :func:`ratio`, at most 1."""
+    v = ratio(got, want)
+    return 1.0 if v > 1.0 else v
+
+
+@_inline
 def luminance(r, g, b):
     return r * LUM_R + g * LUM_G + b * LUM_B
 
@@ -507,6 +517,15 @@ def returned(r, hit, emissive, face_radiance, ray_Le, ray_w):
 
 
 @_inline
+def ray_record(r, g, ray_wi, ray_er, ray_ec, R, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested):
+    """Ray ``r``'s record in slot ``g``'s map (level 0)."""
+    theta, phi = 0.0, 0.0
+    if fine_levels:
+        theta, phi = map_angles(ray_wi[r, 0], ray_wi[r, 1], ray_wi[r, 2], R)
+    return map_record(g, 0, ray_er[r], ray_ec[r], theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
+
+
+@_inline
 def ray_feedback(r, g, hit, emissive, face_radiance, ray_Le, ray_w, ray_wi, ray_er, ray_ec, R, fine_levels, pixels_per_slot, heights, offsets, row_terms,
                  col_cells, nested):
     """Ray ``r``'s returned and predicted luminance and its record in slot ``g``'s map (for the
@@ -514,11 +533,7 @@ def ray_feedback(r, g, hit, emissive, face_radiance, ray_Le, ray_w, ray_wi, ray_
     L0, L1, L2, value_w = returned(r, hit, emissive, face_radiance, ray_Le, ray_w)
     got = luminance(np.float64(L0), np.float64(L1), np.float64(L2)) if value_w > 0 else 0.0
     want = luminance(np.float64(ray_Le[r, 0]), np.float64(ray_Le[r, 1]), np.float64(ray_Le[r, 2]))
-    theta, phi = 0.0, 0.0
-    if fine_levels:
-        theta, phi = map_angles(ray_wi[r, 0], ray_wi[r, 1], ray_wi[r, 2], R)
-    q = map_record(g, 0, ray_er[r], ray_ec[r], theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
-    return got, want, q
+    return got, want, ray_record(r, g, ray_wi, ray_er, ray_ec, R, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
 
 
 @_inline
@@ -671,7 +686,7 @@ def draw_round(
                 scale = 0.0
             if stats[g, SETTLED] > 0:  # settled: it no longer adapts (a = 1)
                 scale = 0.0
-            if scale > 0:
+            if scale > 0 and gcells is None:
                 # efficient_acceptance of an empty record (s2 = t = share = 0, so rho = 1 and no
                 # guard), the same operations: bit for bit.
                 a_empty = clamp(scale * math.sqrt(prior_m2 / prior), floor_, 1.0)
@@ -933,13 +948,9 @@ def update_round(
                 cells[q, 2] += inv_a
         else:
             q = map_record(g, 0, er, ec, theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
-            v = ratio(got, want)
-            if v > 1.0:
-                v = 1.0
+            v = visibility(got, want)
             if gcells is not None and not deferred[g]:  # the ray's visibility, into its group's map
-                sg = g // share
-                local = q - g * pixels_per_slot
-                ray_to_group(gcells, gtot, gcurrent, sg, sg * pixels_per_slot + local, local, v, inv_a, got, want, pixels_per_slot, heights[0])
+                ray_to_group(gcells, gtot, gcurrent, g, q, share, v, inv_a, got, want, pixels_per_slot, heights[0])
             if pilot:  # a pilot ray teaches the group only
                 continue
             stats[g, VISIBLE] += (v if want > 0 else 1.0) * inv_a  # nothing predicted: nothing occluded
@@ -1003,10 +1014,7 @@ def update_round(
             g = ray_slot[r]
             if check[g] != 1 or stats[g, SETTLED] > 0 or stats[g, DIMMED] == 0:
                 continue
-            theta, phi = 0.0, 0.0
-            if fine_levels:
-                theta, phi = map_angles(ray_wi[r, 0], ray_wi[r, 1], ray_wi[r, 2], R)
-            q = map_record(g, 0, ray_er[r], ray_ec[r], theta, phi, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
+            q = ray_record(r, g, ray_wi, ray_er, ray_ec, R, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested)
             if not cells[q, 3] >= ALL_OF * stats[g, 3]:
                 check[g] = 2  # light elsewhere: keep adapting
         for g in range(G):
@@ -1028,12 +1036,7 @@ def update_round(
                 got, want, q = ray_feedback(
                     r, g, hit, emissive, face_radiance, ray_Le, ray_w, ray_wi, ray_er, ray_ec, R, fine_levels, pixels_per_slot, heights, offsets, row_terms, col_cells, nested,
                 )
-                v = ratio(got, want)
-                if v > 1.0:
-                    v = 1.0
-                sg = g // share
-                local = q - g * pixels_per_slot
-                ray_to_group(gcells, gtot, gcurrent, sg, sg * pixels_per_slot + local, local, v, 1.0 / ray_a[r], got, want, pixels_per_slot, heights[0])
+                ray_to_group(gcells, gtot, gcurrent, g, q, share, visibility(got, want), 1.0 / ray_a[r], got, want, pixels_per_slot, heights[0])
     still = 0
     for g in range(G):
         p = points[g]

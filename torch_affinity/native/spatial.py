@@ -78,6 +78,11 @@ def share_weights(positions, normals, size):
     ``size`` consecutive points: (P,) float64."""
     P = positions.shape[0]
     out = np.zeros(P)
+    unit = np.empty((P, 3))
+    for i in range(P):
+        length = max(math.sqrt(normals[i, 0] ** 2 + normals[i, 1] ** 2 + normals[i, 2] ** 2), 1e-12)
+        for k in range(3):
+            unit[i, k] = normals[i, k] / length
     for g0 in range(0, P, size):
         g1 = min(P, g0 + size)
         count = g1 - g0
@@ -86,21 +91,19 @@ def share_weights(positions, normals, size):
         c = np.zeros(3)
         m = np.zeros(3)
         for i in range(g0, g1):
-            length = max(math.sqrt(normals[i, 0] ** 2 + normals[i, 1] ** 2 + normals[i, 2] ** 2), 1e-12)
             for k in range(3):
                 c[k] += positions[i, k]
-                m[k] += normals[i, k] / length
+                m[k] += unit[i, k]
         ml = max(math.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]), 1e-12)
-        r2 = 0.0
         for k in range(3):
             c[k] /= count
             m[k] /= ml
-        for i in range(g0, g1):
-            r2 += (positions[i, 0] - c[0]) ** 2 + (positions[i, 1] - c[1]) ** 2 + (positions[i, 2] - c[2]) ** 2
+        r2 = 0.0
+        for i in range(g0, g1):  # each point's squared distance to the centroid, for now in out
+            out[i] = (positions[i, 0] - c[0]) ** 2 + (positions[i, 1] - c[1]) ** 2 + (positions[i, 2] - c[2]) ** 2
+            r2 += out[i]
         r2 /= count
         for i in range(g0, g1):
-            d2 = (positions[i, 0] - c[0]) ** 2 + (positions[i, 1] - c[1]) ** 2 + (positions[i, 2] - c[2]) ** 2
-            length = max(math.sqrt(normals[i, 0] ** 2 + normals[i, 1] ** 2 + normals[i, 2] ** 2), 1e-12)
-            facing = max((normals[i, 0] * m[0] + normals[i, 1] * m[1] + normals[i, 2] * m[2]) / length, 0.0)
-            out[i] = facing * facing * math.exp(-d2 / max(2.0 * r2, 1e-300))
+            facing = max(unit[i, 0] * m[0] + unit[i, 1] * m[1] + unit[i, 2] * m[2], 0.0)
+            out[i] = facing * facing * math.exp(-out[i] / max(2.0 * r2, 1e-300))
     return out
