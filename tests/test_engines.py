@@ -367,6 +367,21 @@ def test_counters_beyond_int32_match_the_reference() -> None:
     assert np.array_equal(got, want)
 
 
+def test_the_compiled_azimuth_turn_matches_libm() -> None:
+    """The cosine sampler's azimuth: ``kernels.turn_cos_sin(u)`` is ``(cos, sin)(2 pi u)`` to 1e-15
+    everywhere in [0, 1) (torch's own argument ``2 pi u`` is rounded to 7e-16), quadrant and octant
+    edges and the last float below 1 included, and exact at the quadrants' starts."""
+    from torch_affinity.native import kernels
+
+    edges = [k / 8 + e for k in range(8) for e in (0.0, 2.0**-52, -(2.0**-53))]
+    u = np.concatenate((np.clip(edges, 0.0, 1.0 - 2.0**-53), np.random.default_rng(4).random(20000)))
+    got = np.array([kernels.turn_cos_sin(float(x)) for x in u])
+    phi = torch.tensor(u, dtype=torch.float64) * (2 * math.pi)
+    want = torch.stack((torch.cos(phi), torch.sin(phi)), 1).numpy()
+    assert np.abs(got - want).max() < 1e-15
+    assert [kernels.turn_cos_sin(x) for x in (0.0, 0.25, 0.5, 0.75)] == [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)]
+
+
 def test_cli_engine_option(tmp_path, capsys) -> None:
     """``gather --engine torch`` and the default native engine write the same counts, and the
     option reaches the gather (the native engine refuses mis-power)."""

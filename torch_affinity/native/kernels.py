@@ -286,15 +286,45 @@ def product_pdf(b, pixel, ps, cr_cdf, cc_cdf, bin_total, pixel_cell, pixel_ratio
     return (cr_cdf[k + 1] - cr_cdf[k]) * (cc_cdf[m + 1] - cc_cdf[m]) * pixel_ratio[pixel]
 
 
+HALF_PI = 0.5 * math.pi
+_S1, _S3, _S5, _S7, _S9, _S11, _S13, _S15 = ((-1.0) ** k / math.factorial(2 * k + 1) for k in range(8))
+_C0, _C2, _C4, _C6, _C8, _C10, _C12, _C14, _C16 = ((-1.0) ** k / math.factorial(2 * k) for k in range(9))
+
+
+@_inline
+def turn_cos_sin(u):
+    """``(cos, sin)`` of the angle ``2 pi u`` for ``u`` in [0, 1), within 1e-15 of libm's
+    ``cos(2 pi u)`` (whose own argument is rounded to that), in a third of its time: the
+    quadrant and the nearer end of it from ``4 u`` (exact), then Taylor polynomials on
+    [0, pi / 4] (terms to d^15 and d^16: truncation below 1e-16), with no branch on the quadrant."""
+    t = 4.0 * u
+    k = int(t)
+    f = t - k
+    upper = f > 0.5
+    d = (1.0 - f if upper else f) * HALF_PI  # 1 - f is exact for f in [0.5, 1)
+    d2 = d * d
+    d4 = d2 * d2
+    d8 = d4 * d4
+    s = d * (((_S1 + d2 * _S3) + d4 * (_S5 + d2 * _S7)) + d8 * ((_S9 + d2 * _S11) + d4 * (_S13 + d2 * _S15)))
+    c = ((_C0 + d2 * _C2) + d4 * (_C4 + d2 * _C6)) + d8 * (((_C8 + d2 * _C10) + d4 * (_C12 + d2 * _C14)) + d8 * _C16)
+    cq = s if upper else c  # cos and sin of the angle within its quadrant
+    sq = c if upper else s
+    odd = (k & 1) == 1  # quadrants 1 and 3 swap them; 1 and 2 negate the cosine, 2 and 3 the sine
+    x = sq if odd else cq
+    y = cq if odd else sq
+    return x * (1.0 - 2.0 * (((k + 1) >> 1) & 1)), y * (1.0 - 2.0 * ((k >> 1) & 1))
+
+
 @_inline
 def sample_cosine(u0, u1, nx, ny, nz):
-    """``warp.square_to_cosine_hemisphere`` then ``warp.to_world``: ``(x, y, z, local cos)``."""
+    """``warp.square_to_cosine_hemisphere`` then ``warp.to_world``: ``(x, y, z, local cos)``
+    (the azimuth's cosine and sine from :func:`turn_cos_sin`)."""
     r = math.sqrt(u0)
-    phi = TWO_PI * u1
     s = 1.0 - u0
     lz = math.sqrt(s if s > 0.0 else 0.0)
-    lx = r * math.cos(phi)
-    ly = r * math.sin(phi)
+    cos_p, sin_p = turn_cos_sin(u1)
+    lx = r * cos_p
+    ly = r * sin_p
     sign = 1.0 if nz >= 0 else -1.0
     a = -1.0 / (sign + nz)
     b = nx * ny * a
