@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 import trimesh
@@ -283,3 +284,30 @@ def test_black_cells_without_light_near_are_rejected() -> None:
     caps = {"rule": 1.0, "own": DARK_ACCEPTANCE, "group": GROUP_DARK_ACCEPTANCE}
     for q, kind, got, own in zip(ask, kinds, a.tolist(), plain.tolist()):
         assert got == min(own, caps[kind]), (q, kind, got, own)
+
+
+def test_detailed_room_is_the_window_room_with_dearer_rays() -> None:
+    """The benchmark's room of dear rays: each triangle of the window room split into 4^k on the
+    same planes, so the same points, light and occlusion (every one of 50,000 rays from its
+    points gets the same answer), and the same estimate to the bit for a seed."""
+    from torch_affinity.scenes import BENCHMARK_SCENES, detailed_room, window_room
+
+    assert "detailed_room" in BENCHMARK_SCENES
+    plain, fine = window_room(points_per_side=8), detailed_room(points_per_side=8, subdivisions=2)
+    assert sum(len(m.faces) for m in fine.meshes) == 16 * sum(len(m.faces) for m in plain.meshes)
+    assert torch.equal(plain.positions, fine.positions) and torch.equal(plain.env.radiance, fine.env.radiance)
+    for coarse, split in zip(plain.meshes, fine.meshes):  # on the same surfaces, covering them
+        assert abs(split.area - coarse.area) < 1e-9 * coarse.area
+        # (boxes: a vertex within the bounds and on the plane of a face is on the surface)
+        plane = np.abs(split.vertices @ coarse.face_normals.T - (coarse.face_normals * coarse.triangles[:, 0]).sum(1)).min(1)
+        assert plane.max() < 1e-12 and (split.bounds == coarse.bounds).all()
+    a, b = plain.scene(), fine.scene()
+    g = torch.Generator().manual_seed(3)
+    origins = plain.positions[torch.randint(len(plain.positions), (50_000,), generator=g)] + torch.tensor([0.0, 0.0, 1e-3])
+    directions = torch.nn.functional.normalize(torch.randn(50_000, 3, generator=g), dim=1)
+    directions[:, 2] = directions[:, 2].abs()
+    assert torch.equal(a.occluded(origins, directions), b.occluded(origins, directions))
+    sampler = ta.AffinitySampler(ta.EnvironmentSampler(plain.env))
+    r_plain = ta.gather_irradiance(a, plain.positions, plain.normals, sampler, 256, seed=2)
+    r_fine = ta.gather_irradiance(b, fine.positions, fine.normals, sampler, 256, seed=2)
+    assert torch.equal(r_plain.irradiance, r_fine.irradiance) and torch.equal(r_plain.traced, r_fine.traced)

@@ -133,6 +133,21 @@ def window_room(points_per_side: int = 16, env_height: int = 64, seed: int = 0) 
     return BuiltinScene("window_room", _room((1,)), env, pos, nrm)
 
 
+def detailed_room(points_per_side: int = 16, env_height: int = 64, seed: int = 0, subdivisions: int = 7) -> BuiltinScene:
+    """The room of :func:`window_room`, each of its triangles split into ``4 ** subdivisions``
+    (1,769,472 triangles at the default 7): the same surfaces, points and light, so the same
+    answer, but every ray is dearer (a deeper BVH), as in a scene of real detail. (A benchmark
+    scene: where a traced ray costs more than a drawn candidate.)"""
+    built = window_room(points_per_side, env_height, seed)
+    meshes = []
+    for mesh in built.meshes:
+        vertices, faces = mesh.vertices, mesh.faces
+        for _ in range(subdivisions):  # midpoints of planar triangles: the same planes
+            vertices, faces = trimesh.remesh.subdivide(vertices, faces)
+        meshes.append(trimesh.Trimesh(vertices, faces, process=False))
+    return BuiltinScene("detailed_room", meshes, built.env, built.positions, built.normals)
+
+
 LAMP_RADIANCE = 8.0
 """Radiance of the ceiling lamp of :func:`two_window_room`."""
 
@@ -202,5 +217,5 @@ BUILTIN_SCENES = {
     "one_pixel_sun": one_pixel_sun,
 }
 
-BENCHMARK_SCENES = {**BUILTIN_SCENES, "two_window_room": two_window_room}
-"""The built-in scenes and the benchmark's emitting one."""
+BENCHMARK_SCENES = {**BUILTIN_SCENES, "two_window_room": two_window_room, "detailed_room": detailed_room}
+"""The built-in scenes, the benchmark's emitting one and its room of dear rays."""
