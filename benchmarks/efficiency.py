@@ -10,7 +10,11 @@ points, and the distribution over points of that gain (each point's estimated va
 traced rays, base over adaptive: the worst decile and the median); also the measured cost of a
 candidate relative to a traced ray.
 
-    python benchmarks/efficiency.py --json efficiency.json [--engine native|torch] [--threads N]
+    python benchmarks/efficiency.py --json efficiency.json [--engine native|torch] [--threads N] [--triangles N]
+
+With ``--triangles N`` every scene's triangles are split (4 ways, on their own planes) until it
+has at least N: the same answers (the equal-ray ratios repeat to the digit) with dearer rays, as
+in scenes of real detail, where roulette saves more time a rejected candidate.
 
 Times are steady state (each sampler is warmed up once per scene: the first call of a process
 loads the compiled native engine from Numba's cache); the first call's time is reported apart.
@@ -33,7 +37,7 @@ import torch
 import torch_affinity as ta
 from torch_affinity.envmap import luminance
 from torch_affinity.metrics import relative_luminance_errors, relative_scale
-from torch_affinity.scenes import BENCHMARK_SCENES
+from torch_affinity.scenes import BENCHMARK_SCENES, subdivided
 
 
 def samplers(env: ta.EnvironmentMap, candidate_cost: float, product_fraction: float, share_size: int = 16) -> dict:
@@ -143,6 +147,8 @@ def run(args: argparse.Namespace) -> dict:
     results: dict = {"command": "python benchmarks/efficiency.py " + " ".join(args.argv), "load_average_start": os.getloadavg(), "scenes": {}}
     for name in args.scenes:
         built = BENCHMARK_SCENES[name](points_per_side=args.points_per_side)
+        if args.triangles and built.meshes:  # the same surfaces in more triangles: dearer rays
+            built = subdivided(built, args.triangles)
         scene = built.scene()
         pos, nrm = built.positions, built.normals
         ref, ref_var, ref_name = reference(scene, pos, nrm, built.env, args.reference)
@@ -155,7 +161,8 @@ def run(args: argparse.Namespace) -> dict:
         first = ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1, **opts).seconds  # warm-up (loads the engine)
         wet = min((ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1, **opts) for _ in range(3)), key=lambda r: r.seconds)
         c_cand = max(wet.seconds - float(wet.traced.sum()) * c_ray, 0.0) / float(wet.candidates.sum())
-        table = {"reference_sampler": ref_name, "candidate_cost_over_ray": c_cand / c_ray if c_ray > 0 else float("inf"), "first_call_seconds": first,
+        table = {"triangles": scene.n_triangles if scene is not None else 0, "reference_sampler": ref_name,
+                 "candidate_cost_over_ray": c_cand / c_ray if c_ray > 0 else float("inf"), "first_call_seconds": first,
                  "ns_per_candidate": c_cand * 1e9, "ns_per_ray": c_ray * 1e9, "runs": {}}
         for budget in args.budgets:
             row: dict = {}
@@ -215,7 +222,7 @@ def run(args: argparse.Namespace) -> dict:
 
 def print_scene(name: str, table: dict) -> None:
     print(
-        f"\n== {name}  (affinity sampler: {table['ns_per_candidate']:.0f} ns a candidate besides tracing, "
+        f"\n== {name}  ({table['triangles']} triangles; affinity sampler: {table['ns_per_candidate']:.0f} ns a candidate besides tracing, "
         f"{table['ns_per_ray']:.0f} ns a traced ray: ratio {table['candidate_cost_over_ray']:.2f}; "
         f"first call {table['first_call_seconds']:.3f} s; reference {table['reference_sampler']}; load {os.getloadavg()[0]:.2f})"
     )
@@ -247,6 +254,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--reference", type=int, default=65536, help="candidates per point of the reference")
     p.add_argument("--product-fraction", type=float, default=0.7, help="product share of the product-mis mixture (the rest cosine)")
     p.add_argument("--share-size", type=int, default=16, help="points per share group of the 'group' samplers")
+    p.add_argument("--triangles", type=int, default=None,
+                   help="split every scene's triangles (4 ways, on their own planes) until it has at least this many: the same answers, dearer rays")
     p.add_argument("--candidate-cost", type=float, default=0.25, help="candidate cost the efficient rule assumes")
     p.add_argument("--engine", choices=["native", "torch"], default=None, help="engine (default: native where it runs)")
     p.add_argument("--threads", type=int, default=None, help="native engine threads (default: the CPU count)")

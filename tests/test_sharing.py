@@ -286,16 +286,17 @@ def test_black_cells_without_light_near_are_rejected() -> None:
         assert got == min(own, caps[kind]), (q, kind, got, own)
 
 
-def test_detailed_room_is_the_window_room_with_dearer_rays() -> None:
-    """The benchmark's room of dear rays: each triangle of the window room split into 4^k on the
-    same planes, so the same points, light and occlusion (every one of 50,000 rays from its
-    points gets the same answer), and the same estimate to the bit for a seed."""
-    from torch_affinity.scenes import BENCHMARK_SCENES, detailed_room, window_room
+def test_a_subdivided_scene_is_the_same_scene_with_dearer_rays() -> None:
+    """``scenes.subdivided`` (the efficiency benchmark's ``--triangles``): every triangle split into
+    4^k on its own plane, so the same points, light and occlusion (every one of 50,000 rays from
+    its points gets the same answer), and the same estimate to the bit for a seed; bad counts
+    are refused."""
+    from torch_affinity.scenes import BuiltinScene, subdivided, window_room
 
-    assert "detailed_room" in BENCHMARK_SCENES
-    plain, fine = window_room(points_per_side=8), detailed_room(points_per_side=8, subdivisions=2)
-    assert sum(len(m.faces) for m in fine.meshes) == 16 * sum(len(m.faces) for m in plain.meshes)
-    assert torch.equal(plain.positions, fine.positions) and torch.equal(plain.env.radiance, fine.env.radiance)
+    plain = window_room(points_per_side=8)
+    fine = subdivided(plain, 16 * 108 - 5)  # the room's 108 triangles, split twice
+    assert sum(len(m.faces) for m in fine.meshes) == 16 * sum(len(m.faces) for m in plain.meshes) == 16 * 108
+    assert fine.env is plain.env and torch.equal(plain.positions, fine.positions)
     for coarse, split in zip(plain.meshes, fine.meshes):  # on the same surfaces, covering them
         assert abs(split.area - coarse.area) < 1e-9 * coarse.area
         # (boxes: a vertex within the bounds and on the plane of a face is on the surface)
@@ -311,3 +312,9 @@ def test_detailed_room_is_the_window_room_with_dearer_rays() -> None:
     r_plain = ta.gather_irradiance(a, plain.positions, plain.normals, sampler, 256, seed=2)
     r_fine = ta.gather_irradiance(b, fine.positions, fine.normals, sampler, 256, seed=2)
     assert torch.equal(r_plain.irradiance, r_fine.irradiance) and torch.equal(r_plain.traced, r_fine.traced)
+    assert sum(len(m.faces) for m in subdivided(plain, 1).meshes) == 108  # enough already: unchanged
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="triangles must be a positive int"):
+            subdivided(plain, bad)
+    with pytest.raises(ValueError, match="has no mesh"):
+        subdivided(BuiltinScene("empty", [], plain.env, plain.positions, plain.normals), 10)

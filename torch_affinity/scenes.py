@@ -133,19 +133,29 @@ def window_room(points_per_side: int = 16, env_height: int = 64, seed: int = 0) 
     return BuiltinScene("window_room", _room((1,)), env, pos, nrm)
 
 
-def detailed_room(points_per_side: int = 16, env_height: int = 64, seed: int = 0, subdivisions: int = 7) -> BuiltinScene:
-    """The room of :func:`window_room`, each of its triangles split into ``4 ** subdivisions``
-    (1,769,472 triangles at the default 7): the same surfaces, points and light, so the same
-    answer, but every ray is dearer (a deeper BVH), as in a scene of real detail. (A benchmark
-    scene: where a traced ray costs more than a drawn candidate.)"""
-    built = window_room(points_per_side, env_height, seed)
+def subdivided(built: BuiltinScene, triangles: int) -> BuiltinScene:
+    """The same scene with every triangle split into 4 (at its edges' midpoints), as many times
+    as it takes to have at least ``triangles`` in all: the same surfaces, points and light, so
+    the same answer, but dearer rays (a deeper BVH), as in a scene of real detail. Every mesh
+    is split the same number of times.
+
+    Raises:
+        ValueError: ``triangles`` is not a positive int, or the scene has no mesh.
+    """
+    if isinstance(triangles, bool) or not isinstance(triangles, int) or triangles < 1:
+        raise ValueError(f"triangles must be a positive int, got {triangles!r}")
+    if not built.meshes:
+        raise ValueError(f"scene {built.name!r} has no mesh to split")
+    count, splits = sum(len(m.faces) for m in built.meshes), 0
+    while count < triangles:
+        count, splits = 4 * count, splits + 1
     meshes = []
     for mesh in built.meshes:
         vertices, faces = mesh.vertices, mesh.faces
-        for _ in range(subdivisions):  # midpoints of planar triangles: the same planes
+        for _ in range(splits):  # midpoints of a triangle's edges lie in its plane
             vertices, faces = trimesh.remesh.subdivide(vertices, faces)
         meshes.append(trimesh.Trimesh(vertices, faces, process=False))
-    return BuiltinScene("detailed_room", meshes, built.env, built.positions, built.normals)
+    return BuiltinScene(built.name, meshes, built.env, built.positions, built.normals, built.radiance)
 
 
 LAMP_RADIANCE = 8.0
@@ -217,5 +227,5 @@ BUILTIN_SCENES = {
     "one_pixel_sun": one_pixel_sun,
 }
 
-BENCHMARK_SCENES = {**BUILTIN_SCENES, "two_window_room": two_window_room, "detailed_room": detailed_room}
-"""The built-in scenes, the benchmark's emitting one and its room of dear rays."""
+BENCHMARK_SCENES = {**BUILTIN_SCENES, "two_window_room": two_window_room}
+"""The built-in scenes and the benchmark's emitting one."""
