@@ -27,7 +27,7 @@ from conftest import HALF_PLANE_SIZE as QUAD_HALF
 from conftest import half_plane_occluder, pixel_cosine_integral, up_points
 from torch_affinity import affinity_map
 from torch_affinity.affinity_map import MIN_AFFINITY
-from torch_affinity.samplers.affinity import AffinitySampler, luminance_ratio
+from torch_affinity.samplers.affinity import SAVINGS_CANDIDATES, AffinitySampler, luminance_ratio
 from torch_affinity.scenes import ground_plane, hot_pixel_map, one_pixel_sun, open_sky, window_room
 from torch_affinity.testing import assert_unbiased, detectable_relative_bias
 
@@ -825,6 +825,34 @@ def test_round_sizes(base: str, rule: str) -> None:
     assert_sane(big, M)
     assert torch.equal(big.traced, base_r.traced)
     torch.testing.assert_close(big.irradiance, base_r.irradiance, rtol=1e-12, atol=0)
+
+
+def test_rounds_of_the_savings_count_or_more_still_adapt() -> None:
+    """With rounds of :data:`SAVINGS_CANDIDATES` candidates or more, a point's first round is all
+    a = 1 (nothing learnt yet): the savings check waits for a second round, drawn with a map,
+    instead of settling every point at once. On the window room's floor (its walls black) rounds
+    of 64 and 128 reject like rounds of 16 (over a third of the base's rays saved), the engines
+    make the same decisions, and the estimate stays unbiased against a 2^20-candidate ``mis``
+    reference (64 replicates of one point)."""
+    from torch_affinity.scenes import window_room
+
+    built = window_room(points_per_side=2)
+    scene, R, M = built.scene(), 64, 512
+    pos = torch.tensor([[0.7, -0.4, 0.0]]).expand(R, 3).contiguous()
+    nrm = torch.tensor([[0.0, 0.0, 1.0]]).expand(R, 3).contiguous()
+    env_s = ta.EnvironmentSampler(built.env)
+    mis = ta.MixtureSampler(env_s, ta.CosineSampler(built.env), 0.5)
+    ref = ta.gather_irradiance(scene, pos[:1], nrm[:1], mis, 1 << 20, seed=seed_of("big rounds ref")).irradiance[0, 0].item()
+    seed = seed_of("big rounds")
+    base = gather_adaptive(scene, pos, nrm, env_s, M, seed=seed)
+    for round_size in (16, 64, 128):
+        sampler = AffinitySampler(env_s, round_size=round_size)
+        assert sampler.rule.savings_after == max(SAVINGS_CANDIDATES, 2 * round_size)
+        r = gather_adaptive(scene, pos, nrm, sampler, M, seed=seed)
+        assert torch.equal(r.traced, gather_adaptive(scene, pos, nrm, sampler, M, seed=seed, engine="torch").traced), round_size
+        assert_sane(r, M)
+        assert r.traced.sum().item() < 0.65 * base.traced.sum().item(), round_size
+        assert_unbiased(r.irradiance[:, 0], ref, z_max=4.0, what=f"rounds of {round_size}")
 
 
 SEQUENCE_POINTS = {("halton", "efficient"): 200, ("halton", "paper"): 300, ("random", "efficient"): 700, ("random", "paper"): 2000}

@@ -72,7 +72,8 @@ a direction set occluded half the time goes unseen by 16 rays with probability 2
 
 SAVINGS_CANDIDATES = 64
 """Candidates after which a point whose roulette rejects fewer than :data:`MIN_SAVINGS` of them
-(in expectation, ``sum (1 - a) / n``) settles (``adapt="auto"``)."""
+(in expectation, ``sum (1 - a) / n``) settles (``adapt="auto"``); at least two rounds, so that
+one of them was drawn with a map."""
 
 MIN_SAVINGS = 0.01
 """Fewest expected rejections per candidate that keep a point adapting after
@@ -457,8 +458,8 @@ class AffinitySampler:
             or, at the end of any later round, when its rays show less of the base's candidates
             occluded than ``candidate_cost`` (``sum (1 - v) / a < candidate_cost sum 1 / a``, v the
             visibility of a traced ray: roulette could not save enough rays to pay for the map),
-            or, from :data:`SAVINGS_CANDIDATES` candidates on, when its roulette has rejected
-            fewer than :data:`MIN_SAVINGS` of its candidates in expectation (``sum (1 - a) / n``):
+            or, from :data:`SAVINGS_CANDIDATES` candidates (and two rounds) on, when its roulette
+            has rejected fewer than :data:`MIN_SAVINGS` of its candidates in expectation (``sum (1 - a) / n``):
             it keeps a = 1 for the rest of its candidates and pays no map cost, and a group of
             points that have all settled runs in the base sampler's rounds. The decision depends
             on earlier rounds only, so the estimate stays unbiased. ``"always"``: every point
@@ -538,7 +539,10 @@ class AffinitySampler:
             if levels not in (None, 1):
                 raise ValueError(f"levels applies to the paper rule only: the efficient rule uses one map level, got levels={levels}")
             settle_after = max(self.round_size, SETTLE_CANDIDATES) if adapt == "auto" else None
-            savings_after = SAVINGS_CANDIDATES if adapt == "auto" else None
+            # The savings check waits for a round drawn with a map: a point's first round is all
+            # a = 1 (nothing learnt yet), so with rounds of SAVINGS_CANDIDATES or more it would
+            # find no savings and settle every point before any could reject.
+            savings_after = max(SAVINGS_CANDIDATES, 2 * self.round_size) if adapt == "auto" else None
             if cells == "equal-area" and (env is None or env.width % (2 * (resolution or 32))):
                 raise ValueError(
                     "cells='equal-area' needs a base that reports environment pixels and a map whose width is a multiple of "
