@@ -294,7 +294,7 @@ _C0, _C2, _C4, _C6, _C8, _C10, _C12, _C14, _C16 = ((-1.0) ** k / math.factorial(
 @_inline
 def turn_cos_sin(u):
     """``(cos, sin)`` of the angle ``2 pi u`` for ``u`` in [0, 1), within 1e-15 of libm's
-    ``cos(2 pi u)`` (whose own argument is rounded to that), in a third of its time: the
+    ``cos(2 pi u)`` (whose own argument is rounded to that), in about half its time: the
     quadrant and the nearer end of it from ``4 u`` (exact), then Taylor polynomials on
     [0, pi / 4] (terms to d^15 and d^16: truncation below 1e-16), with no branch on the quadrant."""
     t = 4.0 * u
