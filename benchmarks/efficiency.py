@@ -11,6 +11,10 @@ traced rays, base over adaptive: the worst decile and the median); also the meas
 candidate relative to a traced ray.
 
     python benchmarks/efficiency.py --json efficiency.json [--engine native|torch] [--threads N] [--triangles N]
+    python benchmarks/efficiency.py --env map.exr --points points.npz [--mesh scene.glb] --budgets 256
+
+With ``--env``, ``--points`` (and ``--mesh``) it measures your own scene instead, read as the
+command line's ``gather`` reads it: whether the affinity sampler pays there, and which base.
 
 With ``--triangles N`` every scene's triangles are split (4 ways, on their own planes) until it
 has at least N: the same answers (the equal-ray ratios repeat to the digit) with dearer rays, as
@@ -26,6 +30,7 @@ samplers alike).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import threading
@@ -37,7 +42,7 @@ import torch
 import torch_affinity as ta
 from torch_affinity.envmap import luminance
 from torch_affinity.metrics import relative_luminance_errors, relative_scale
-from torch_affinity.scenes import BENCHMARK_SCENES, subdivided
+from torch_affinity.scenes import BENCHMARK_SCENES, from_files, subdivided
 
 
 def samplers(env: ta.EnvironmentMap, candidate_cost: float, product_fraction: float, share_size: int = 16) -> dict:
@@ -145,8 +150,13 @@ def bootstrap_ratio(err_a: torch.Tensor, t_a: float, err_b: torch.Tensor, t_b: f
 
 def run(args: argparse.Namespace) -> dict:
     results: dict = {"command": "python benchmarks/efficiency.py " + " ".join(args.argv), "load_average_start": os.getloadavg(), "scenes": {}}
-    for name in args.scenes:
-        built = BENCHMARK_SCENES[name](points_per_side=args.points_per_side)
+    if args.env is not None:  # your own files
+        builders = [lambda: from_files(args.env, args.points, args.mesh, args.env_up, args.env_rotate)]
+    else:
+        builders = [functools.partial(BENCHMARK_SCENES[name], points_per_side=args.points_per_side) for name in args.scenes or BENCHMARK_SCENES]
+    for builder in builders:
+        built = builder()
+        name = built.name
         if args.triangles and built.meshes:  # the same surfaces in more triangles: dearer rays
             built = subdivided(built, args.triangles)
         scene = built.scene()
@@ -246,7 +256,12 @@ def main(argv: list[str] | None = None) -> None:
     import sys
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenes", nargs="+", default=list(BENCHMARK_SCENES), choices=list(BENCHMARK_SCENES))
+    p.add_argument("--scenes", nargs="+", default=None, choices=list(BENCHMARK_SCENES), help="built-in scenes (default: all)")
+    p.add_argument("--env", help="your own scene instead: an RGB equirectangular OpenEXR map (with --points, and --mesh for occluders)")
+    p.add_argument("--points", help="with --env: an .npz of positions (P, 3) and normals (P, 3)")
+    p.add_argument("--mesh", help="with --env: an occluder mesh file (.ply, .obj, .glb, .gltf, .stl, .off)")
+    p.add_argument("--env-up", choices=("z", "y"), default="z", help="with --env: world axis the map's top row faces")
+    p.add_argument("--env-rotate", type=float, default=0.0, help="with --env: rotation of the map about its up axis, degrees")
     p.add_argument("--budgets", nargs="+", type=int, default=[64, 256])
     p.add_argument("--seeds", type=int, default=4)
     p.add_argument("--extra-timings", type=int, default=4, help="timed calls of seed 0 besides the seeds' (a time is the best of all)")
@@ -261,6 +276,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=None, help="native engine threads (default: the CPU count)")
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
+    if args.env is not None and (args.points is None or args.scenes is not None):
+        p.error("--env takes --points (and --mesh for occluders), and no --scenes: it is the scene")
+    if args.env is None and (args.points is not None or args.mesh is not None):
+        p.error("--points and --mesh describe your own scene: give its --env too")
     args.argv = sys.argv[1:] if argv is None else argv
     start = time.perf_counter()
     results = run(args)

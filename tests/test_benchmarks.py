@@ -40,3 +40,34 @@ def test_efficiency_benchmark_runs_and_triangles_change_no_answer(tmp_path, caps
         if label in efficiency.BASE_OF:
             assert row["efficiency_ratio_equal_traced"] == split[label]["efficiency_ratio_equal_traced"]
             assert row["efficiency_ratio_equal_time"] > 0
+
+
+def test_efficiency_benchmark_measures_your_own_files(tmp_path, capsys) -> None:
+    """``--env``, ``--points`` and ``--mesh`` measure a scene read from files (here the window room
+    as ``example`` writes it): the same figures as the built-in scene's to the bit (the files hold
+    the same map, points and triangles); ``--env`` without ``--points``, or with ``--scenes``, and
+    ``--points`` alone are refused."""
+    from torch_affinity.cli import main as cli
+
+    efficiency = load_efficiency()
+    assert cli(["example", str(tmp_path / "room"), "--scene", "window_room", "--points-per-side", "4"]) == 0
+    files = ["--env", str(tmp_path / "room" / "env.exr"), "--points", str(tmp_path / "room" / "points.npz"), "--mesh", str(tmp_path / "room" / "scene.glb")]
+    common = ["--budgets", "16", "--seeds", "1", "--extra-timings", "0", "--reference", "128"]
+    efficiency.main([*files, *common, "--json", str(tmp_path / "yours.json")])
+    efficiency.main(["--scenes", "window_room", "--points-per-side", "4", *common, "--json", str(tmp_path / "builtin.json")])
+    yours = json.loads((tmp_path / "yours.json").read_text())["scenes"]
+    builtin = json.loads((tmp_path / "builtin.json").read_text())["scenes"]["window_room"]
+    assert list(yours) == ["points"] and yours["points"]["triangles"] == builtin["triangles"] == 108
+    for label, row in builtin["runs"]["16"].items():
+        mine = yours["points"]["runs"]["16"][label]
+        assert (mine["traced_per_point"], mine["rel_mse"]) == (row["traced_per_point"], row["rel_mse"]), label
+    capsys.readouterr()
+    for argv in (files[:2], [*files, "--scenes", "open_sky"], files[2:4]):
+        with pytest.raises(SystemExit) as exit_:
+            efficiency.main([*argv, *common])
+        assert exit_.value.code == 2
+    assert "--env takes --points" in capsys.readouterr().err
+    from torch_affinity.scenes import from_files
+
+    with pytest.raises(FileNotFoundError, match="environment map not found: .*nothing.exr"):
+        from_files(str(tmp_path / "nothing.exr"), files[3])

@@ -76,6 +76,32 @@ def _some_area(vertices: np.ndarray, faces: np.ndarray, chunk: int = 4096) -> bo
     return False
 
 
+def load_meshes(path: str | os.PathLike) -> list:
+    """The triangle meshes of a file of one of :data:`MESH_FORMATS` (a multi-part scene's parts),
+    read without trimesh's processing (its vertices as stored: :class:`Scene` then checks them).
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: an unsupported format, an empty file, or one that cannot be read as a mesh
+            (the message names the file).
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"mesh file not found: {path}")
+    suffix = os.path.splitext(path)[1].lower()
+    if suffix not in MESH_FORMATS:
+        raise ValueError(f"{path}: unsupported mesh format {suffix or '(no extension)'!r}: expected one of {', '.join(MESH_FORMATS)}")
+    if os.path.getsize(path) == 0:
+        raise ValueError(f"{path}: mesh file is empty (0 bytes)")
+    import trimesh
+
+    try:
+        loaded = trimesh.load(path, force="scene", process=False)
+        return [m for m in loaded.dump() if isinstance(m, trimesh.Trimesh)]
+    except Exception as err:  # trimesh raises many types for unreadable files
+        raise ValueError(f"cannot read mesh {path}: {type(err).__name__}: {err}") from None
+
+
 class Scene:
     """Triangle occluders with optional constant radiance per mesh, queried with Embree.
 
@@ -171,22 +197,9 @@ class Scene:
                 that is empty, degenerate or has non-finite vertices (the message names the file).
         """
         path = os.fspath(path)
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"mesh file not found: {path}")
-        suffix = os.path.splitext(path)[1].lower()
-        if suffix not in MESH_FORMATS:
-            raise ValueError(f"{path}: unsupported mesh format {suffix or '(no extension)'!r}: expected one of {', '.join(MESH_FORMATS)}")
-        if os.path.getsize(path) == 0:
-            raise ValueError(f"{path}: mesh file is empty (0 bytes)")
-        import trimesh
-
+        meshes = load_meshes(path)
         try:
-            loaded = trimesh.load(path, force="scene", process=False)
-            geometry = [m for m in loaded.dump() if isinstance(m, trimesh.Trimesh)]
-        except Exception as err:  # trimesh raises many types for unreadable files
-            raise ValueError(f"cannot read mesh {path}: {type(err).__name__}: {err}") from None
-        try:
-            return cls.from_trimesh(geometry, radiance, threads)
+            return cls.from_trimesh(meshes, radiance, threads)
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from None
 

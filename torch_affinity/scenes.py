@@ -7,6 +7,7 @@ points with normals. All randomness comes from the ``seed`` argument.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,7 +15,8 @@ import torch
 import trimesh
 
 from .envmap import EnvironmentMap
-from .scene import Scene
+from .io.points import load_points
+from .scene import Scene, load_meshes
 
 
 @dataclass
@@ -156,6 +158,23 @@ def subdivided(built: BuiltinScene, triangles: int) -> BuiltinScene:
             vertices, faces = trimesh.remesh.subdivide(vertices, faces)
         meshes.append(trimesh.Trimesh(vertices, faces, process=False))
     return BuiltinScene(built.name, meshes, built.env, built.positions, built.normals, built.radiance)
+
+
+def from_files(env: str, points: str, mesh: str | None = None, up: str = "z", rotate_deg: float = 0.0) -> BuiltinScene:
+    """A scene of your own files, as the command line's ``gather`` reads them: an RGB
+    equirectangular OpenEXR map (``up``, ``rotate_deg`` as in
+    :meth:`~torch_affinity.EnvironmentMap.from_exr`), an ``.npz`` of ``positions`` and ``normals``,
+    and optionally a mesh file (its parts black occluders). Named after the points file.
+
+    Raises:
+        FileNotFoundError, ValueError: a missing or unreadable file (the message names it).
+    """
+    if not os.path.isfile(env):
+        raise FileNotFoundError(f"environment map not found: {env}")
+    positions, normals = load_points(points)
+    meshes = load_meshes(mesh) if mesh is not None else []
+    name = os.path.splitext(os.path.basename(points))[0]
+    return BuiltinScene(name, meshes, EnvironmentMap.from_exr(env, up, rotate_deg), positions, normals)
 
 
 LAMP_RADIANCE = 8.0
