@@ -62,6 +62,13 @@ def assert_same(a: ta.GatherResult, b: ta.GatherResult) -> None:
     assert not torch.isnan(a.irradiance).any() and not torch.isnan(a.variance).any()
 
 
+@pytest.fixture(autouse=True)
+def threads_even_for_small_gathers(monkeypatch) -> None:
+    """These gathers are small; they still run on the worker threads they ask for (the serial
+    shortcut for small gathers has its own test), so the thread tests keep their power."""
+    monkeypatch.setattr(native, "SERIAL_CANDIDATES", 0)
+
+
 @pytest.fixture(scope="module")
 def room() -> scenes.BuiltinScene:
     return scenes.window_room(points_per_side=10)
@@ -223,6 +230,29 @@ def test_a_worker_keeps_its_workspace_for_all_of_its_tasks(room, monkeypatch) ->
     assert len(room.positions) // 8 >= 8 and 1 <= len(taken) <= 2
     assert sum(len(v) for v in native._free_workspaces.values()) >= kept  # given back
     assert_same(r, ta.gather_irradiance(room.scene(), room.positions, room.normals, sampler, 64, seed=1, threads=1, group_size=8))
+
+
+def test_small_gathers_run_on_the_calling_thread(room, monkeypatch) -> None:
+    """A gather of at most ``SERIAL_CANDIDATES`` candidates (budgets summed, or caps with a traced
+    budget) runs on the calling thread whatever ``threads`` says (handing tasks to the pool costs
+    more than a second thread saves there), one more candidate on the pool; the same results."""
+    monkeypatch.setattr(native, "SERIAL_CANDIDATES", 1 << 13)
+    pooled = []
+    run_tasks = native._run_tasks
+    monkeypatch.setattr(native, "_run_tasks", lambda *a: (pooled.append(1), run_tasks(*a)))
+    scene, sampler = room.scene(), ta.AffinitySampler(ta.EnvironmentSampler(room.env))
+    P = len(room.positions)
+    rays = torch.full((P,), (1 << 13) // P, dtype=torch.int64)
+    rays[: (1 << 13) - int(rays.sum())] += 1  # exactly SERIAL_CANDIDATES in all
+    serial = ta.gather_irradiance(scene, room.positions, room.normals, sampler, rays, seed=5, threads=2)
+    assert int(serial.candidates.sum()) == 1 << 13 and not pooled
+    rays[0] += 1
+    pool = ta.gather_irradiance(scene, room.positions, room.normals, sampler, rays, seed=5, threads=2)
+    assert pooled == [1]
+    same = ta.gather_irradiance(scene, room.positions, room.normals, sampler, rays, seed=5, threads=1)
+    assert_same(pool, same)
+    traced = ta.gather_irradiance(scene, room.positions, room.normals, sampler, 8, budget="traced", max_candidates=(1 << 13) // P + 1, seed=5, threads=2)
+    assert pooled == [1, 1] and int(traced.traced.sum()) <= 8 * P  # caps of 82 a point: 8200 > 8192
 
 
 def _lines(a: np.ndarray) -> range:

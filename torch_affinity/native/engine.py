@@ -64,6 +64,12 @@ TASKS_PER_THREAD = 8
 TASK_CANDIDATES = 1 << 20
 """Most candidates of a task (about 0.1 s): the last tasks of a big gather keep every thread busy."""
 
+SERIAL_CANDIDATES = 1 << 13
+"""Candidates (the sum of the budgets, or of the caps with a traced-ray budget) up to which a
+gather runs on the calling thread: handing its tasks to the pool and waiting for them costs
+0.2-1.5 ms here, more than a second thread saves on so little work (1024 points x 4 candidates:
+1.69 against 1.86 ms on two threads; 16384 candidates are about even, 32768 faster on two)."""
+
 CALL_CANDIDATES = 1 << 18
 """Candidates of one call of the compiled loop (about 20-50 ms): between calls a worker stops
 when another failed or the caller pressed Ctrl-C, and reports progress."""
@@ -412,7 +418,8 @@ def run(
         limit: (P,) int64 candidate cap (``traced_budget`` only).
         traced_budget: stop at ``goal`` traced rays (the paper's ratio estimator).
         seed, sequence: as in :func:`~torch_affinity.gather_irradiance`.
-        threads: worker threads (default: the CPU count); results do not depend on it.
+        threads: worker threads (default: the CPU count; one for at most :data:`SERIAL_CANDIDATES`
+            candidates); results do not depend on it.
         group_size: points per group; results do not depend on it.
         progress: optional callable receiving, after every call of the compiled loop (about
             :data:`CALL_CANDIDATES` candidates), the candidates it counted (the rays it traced
@@ -559,6 +566,8 @@ def run(
                     timings[key] = timings.get(key, 0.0) + float(seconds)
 
     threads = max(1, int(threads or os.cpu_count() or 1))
+    if int(limit_np.sum() if traced_budget else goal_np.sum()) <= SERIAL_CANDIDATES:
+        threads = 1  # (the same results: they do not depend on the threads)
     groups = -(-P // group)
     per_task = group * max(1, min(-(-groups // (TASKS_PER_THREAD * threads)), TASK_CANDIDATES // (group * most)))  # whole groups
     tasks = [(b, min(P, b + per_task)) for b in range(0, P, per_task)]
