@@ -76,7 +76,7 @@ def _some_area(vertices: np.ndarray, faces: np.ndarray, chunk: int = 4096) -> bo
     return False
 
 
-def load_meshes(path: str | os.PathLike) -> list:
+def load_meshes(path: str | os.PathLike) -> list[trimesh.Trimesh]:
     """The triangle meshes of a file of one of :data:`MESH_FORMATS` (a multi-part scene's parts),
     read without trimesh's processing (its vertices as stored: :class:`Scene` then checks them).
 
