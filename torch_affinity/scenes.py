@@ -169,12 +169,11 @@ def from_files(env: str, points: str, mesh: str | None = None, up: str = "z", ro
     Raises:
         FileNotFoundError, ValueError: a missing or unreadable file (the message names it).
     """
-    if not os.path.isfile(env):
-        raise FileNotFoundError(f"environment map not found: {env}")
+    environment = EnvironmentMap.from_exr(env, up, rotate_deg)  # (first: a missing map is the first error)
     positions, normals = load_points(points)
     meshes = load_meshes(mesh) if mesh is not None else []
     name = os.path.splitext(os.path.basename(points))[0]
-    return BuiltinScene(name, meshes, EnvironmentMap.from_exr(env, up, rotate_deg), positions, normals)
+    return BuiltinScene(name, meshes, environment, positions, normals)
 
 
 LAMP_RADIANCE = 8.0

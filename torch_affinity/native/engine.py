@@ -480,7 +480,8 @@ def run(
         return np.array([stream_key(seed, stream, 0), stream_key(seed, stream, 1), stream_key(seed, ROULETTE_STREAM + 1, 0)], np.int64)
 
     keys = stream_keys(seed)
-    most = int(limit_np.max() if traced_budget else goal_np.max())
+    caps = limit_np if traced_budget else goal_np  # every point's most candidates
+    most = int(caps.max())
     halton_table = _halton_table(min(1 << max(most - 1, 63).bit_length(), HALTON_TABLE))  # a power of two: few sizes
 
     pixels = int((2 * rule.heights * rule.heights).sum())
@@ -566,7 +567,7 @@ def run(
                     timings[key] = timings.get(key, 0.0) + float(seconds)
 
     threads = max(1, int(threads or os.cpu_count() or 1))
-    if int(limit_np.sum() if traced_budget else goal_np.sum()) <= SERIAL_CANDIDATES:
+    if int(caps.sum()) <= SERIAL_CANDIDATES:
         threads = 1  # (the same results: they do not depend on the threads)
     groups = -(-P // group)
     per_task = group * max(1, min(-(-groups // (TASKS_PER_THREAD * threads)), TASK_CANDIDATES // (group * most)))  # whole groups
