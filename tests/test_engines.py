@@ -115,6 +115,51 @@ def test_emitting_occluders_and_rotated_maps_agree() -> None:
         )
 
 
+@pytest.mark.parametrize("sequence", ["halton", "random"])
+def test_samples_drawn_in_batches_agree(room, shadow, monkeypatch, sequence: str) -> None:
+    """Every map drawn in batches (``kernels.draw_batch``, a large map's path): the same
+    decisions and estimates as the reference, for every sampler."""
+    monkeypatch.setattr(native.K, "BATCH_PIXELS", 1)
+    for built in (room, shadow):
+        scene = built.scene()
+        for budget in ("candidates", "traced"):
+            for make in samplers(built.env).values():
+                kw = dict(seed=5, sequence=sequence, budget=budget)
+                a = ta.gather_irradiance(scene, built.positions, built.normals, make(), 40, engine="native", **kw)
+                assert_same(a, ta.gather_irradiance(scene, built.positions, built.normals, make(), 40, engine="torch", **kw))
+
+
+def test_a_large_rotated_map_with_black_pixels_agrees(room) -> None:
+    """A map of more than ``kernels.BATCH_PIXELS`` pixels (drawn in batches), rotated, with a
+    black patch (rays toward it are counted untraced)."""
+    rgb = scenes.sky_map(160)
+    rgb[20:40, 50:90] = 0.0
+    env = ta.EnvironmentMap(rgb, ta.rotation_to_world("y", 47.0))
+    assert env.height * env.width > native.K.BATCH_PIXELS
+    scene = room.scene()
+    env_s, cos_s = ta.EnvironmentSampler(env), ta.CosineSampler(env)
+    group_mis = ta.AffinitySampler(ta.MixtureSampler(env_s, cos_s, 0.5), share="group")
+    for sampler in (env_s, ta.MixtureSampler(env_s, cos_s, 0.4), ta.AffinitySampler(env_s), group_mis):
+        kw = dict(seed=8, budget="traced")
+        a = ta.gather_irradiance(scene, room.positions, room.normals, sampler, 48, engine="native", **kw)
+        assert_same(a, ta.gather_irradiance(scene, room.positions, room.normals, sampler, 48, engine="torch", **kw))
+
+
+def test_compilation_is_announced_for_new_kinds_of_gather_only(room, monkeypatch, capsys) -> None:
+    """The compiled loop's arguments of a gather: known types (compiled in this process) get no
+    message, types it was never compiled for (a float where a counter goes) get one."""
+    announce, seen = native._announce_compilation, []
+    monkeypatch.setattr(native, "_announce_compilation", seen.append)
+    ta.gather_irradiance(room.scene(), room.positions, room.normals, ta.EnvironmentSampler(room.env), 8, seed=0, engine="native")
+    capsys.readouterr()
+    monkeypatch.setattr(native, "_announced", set())
+    announce(seen[0])
+    assert "compiling" not in capsys.readouterr().err
+    monkeypatch.setattr(native, "_announced", set())
+    announce((1.5,) + seen[0][1:])
+    assert "compiling the native engine" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("threads,group", [(1, 1), (1, 7), (2, 3), (2, 128), (3, 1000)])
 def test_independent_of_threads_and_groups(room, threads: int, group: int) -> None:
     scene = room.scene()

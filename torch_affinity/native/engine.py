@@ -22,6 +22,7 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import torch
 
@@ -217,22 +218,27 @@ def supports(sampler: DirectionSampler) -> bool:
     return base is not None and _runs_rule(sampler, base.env)
 
 
-_announced = False
+_announced: set[tuple[bool, ...]] = set()
+_announce_lock = threading.Lock()
 
 
-def _announce_compilation() -> None:
-    """Say once on stderr when the kernels are not cached yet (the first run on a machine)."""
-    global _announced
-    if _announced:
-        return
-    _announced = True
-    for fn in (K.draw_round, K.update_round):
-        cache = getattr(fn, "_cache", None)
-        impl = getattr(cache, "_cache_file", None)
-        index = getattr(impl, "_index_path", None)
-        if index is None or not os.path.exists(index):
-            print("torch_affinity: compiling the native engine (first run on this machine, 10-30 s; cached for later runs)", file=sys.stderr)
+def _announce_compilation(args: tuple) -> None:
+    """Say on stderr when the compiled loop is about to be compiled for these arguments' types
+    (the first gather of its kind on a machine: a first gather, a product sampler, shared
+    learning, a large map; each is cached once compiled). Checked once per kind a process."""
+    kind = tuple(a is None for a in args)  # what the compiled versions differ in
+    with _announce_lock:
+        if kind in _announced:
             return
+        _announced.add(kind)
+    try:
+        types = tuple(numba.typeof(a) for a in args)
+        cached = {tuple(key[0]) for key in K.run_groups._cache._cache_file._load_index()}
+    except Exception:  # (Numba's cache index is not public: if it changes, no message)
+        return
+    if types not in cached and types not in {tuple(sig) for sig in K.run_groups.signatures}:
+        message = "compiling the native engine for this kind of gather (first time on this machine, 10-30 s; cached for later runs)"
+        print(f"torch_affinity: {message}", file=sys.stderr)
 
 
 CACHE_LINE = 64
@@ -282,6 +288,8 @@ class _Workspace:
         self.ray_a = _private(rays, np.float64)
         self.ray_Le = _private((rays, 3), np.float32)
         self.hit = _private(rays, np.int32)
+        self.batch_f = _private((K.BATCH, 11), np.float64)  # draw_batch's samples
+        self.batch_i = _private((K.BATCH, 5), np.int64)
         self.rayhit = _private(K.RAY_WORDS, np.uint32)
         self.timespec = _private(2, np.int64)
         self.seconds = _private(3, np.float64)
@@ -437,7 +445,6 @@ def run(
     rule = _rule(sampler, base.env) if base is not None else None
     if base is None or rule is None:
         raise ValueError(f"the native engine cannot run {type(sampler).__name__}; use engine='torch'")
-    _announce_compilation()
     P = int(normals.shape[0])
     # The per-point arrays the loop reads and writes, in cache lines of their own (_private).
     normals_np = _private_copy(normals, np.float64)
@@ -524,6 +531,8 @@ def run(
         pilot_args = (0, keys, goal_np, done, sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced)
 
     held: dict[int, _Workspace] = {}  # each worker thread's workspace, for all of its tasks
+    # A large map's environment-sampler samples are drawn in batches (kernels.draw_batch).
+    batched = base.sampler is not None and not product and H * W >= K.BATCH_PIXELS
 
     def run_points(begin: int, end: int) -> None:
         """Run the groups of points ``begin`` to ``end`` (whole groups) on this thread, in calls
@@ -539,7 +548,7 @@ def run(
         while position < end:
             if stop.is_set():  # another worker failed, or the caller was interrupted
                 return
-            code = K.run_groups(
+            args = (
                 position, end, group, fresh, CALL_CANDIDATES, round_size, settled_round, all_points, ws.active, budget, goal_np, limit_np, done,
                 normals_np, origins_np, ids_np, seq_kind, keys, halton_table, base.kind, base.fraction,
                 marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
@@ -547,11 +556,13 @@ def run(
                 rule.kind, ws.current, ws.cells, ws.stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
                 *shared,
                 ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
-                not emissive,
+                not emissive, ws.batch_f if batched else None, ws.batch_i if batched else None,
                 sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, ws.traced_here, ws.check, ws.deferred,
                 *pilot_args, ws.pilot_stats, ws.pilot_active,
                 emissive, face_radiance, scene_ptr, occluded8, intersect8, ws.hit, ws.rayhit, timed, clock, ws.timespec, ws.seconds,
             )
+            _announce_compilation(args)
+            code = K.run_groups(*args)
             if code == -1:
                 raise RuntimeError("internal error: an acceptance probability is not in (0, 1]; please report it")
             if code == -2:

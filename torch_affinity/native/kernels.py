@@ -214,24 +214,148 @@ def place_in_pixel(row, col, f0, f1, cos_edges, R, identity, col_cos, col_sin, s
 
 
 @_inline
-def sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, identity, col_cos, col_sin, step):
-    """``samplers.environment._choose_pixels`` and ``_directions`` for one candidate.
-
-    Returns ``(x, y, z, row, col)``: the world direction and the pixel.
-    """
+def env_row(u0, marginal, m_guide, H, Gm):
+    """``samplers.environment._choose_pixels``' row of ``u0`` and the offset in it (clamped)."""
     row = invert_cdf(marginal, m_guide, u0, 0, H, Gm)
     c0 = marginal[row]
     c1 = marginal[row + 1]
     f0 = min(max((u0 - c0) / max(c1 - c0, 1e-300), 0.0), 1.0)
     if row != H - 1:
         f0 = min(f0, INSIDE)
-    col = invert_cdf(conditional, c_guide, u1, row, W, Gc)
+    return row, f0
+
+
+@_inline
+def env_col_offset(u1, row, col, conditional, W):
+    """The offset of ``u1`` in column ``col`` of row ``row``'s conditional CDF (clamped)."""
     k = row * (W + 1) + col
     d0 = conditional[k]
     d1 = conditional[k + 1]
-    f1 = min(max((u1 - d0) / max(d1 - d0, 1e-300), 0.0), INSIDE)
+    return min(max((u1 - d0) / max(d1 - d0, 1e-300), 0.0), INSIDE)
+
+
+@_inline
+def sample_env(u0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, identity, col_cos, col_sin, step):
+    """``samplers.environment._choose_pixels`` and ``_directions`` for one candidate (a small
+    map's; :func:`draw_batch` draws a large map's).
+
+    Returns ``(x, y, z, row, col)``: the world direction and the pixel.
+    """
+    row, f0 = env_row(u0, marginal, m_guide, H, Gm)
+    col = invert_cdf(conditional, c_guide, u1, row, W, Gc)
+    f1 = env_col_offset(u1, row, col, conditional, W)
     x, y, z = place_in_pixel(row, col, f0, f1, cos_edges, R, identity, col_cos, col_sin, step)
     return x, y, z, row, col
+
+
+BATCH = 32
+"""Candidates of a point whose base samples are drawn together (:func:`draw_batch`)."""
+
+BATCH_PIXELS = 1 << 15
+"""Fewest pixels of an environment map whose samples the engine draws in batches
+(:func:`draw_batch`); a smaller map's tables stay in cache, where batches only add work."""
+
+
+@_inline
+def numbers(c, seq_kind, halton_table, shift0, shift1, h0, h1):
+    """The two numbers of counter ``c`` of a point: its Halton point (shifts ``shift0``,
+    ``shift1``) or its random-stream numbers (point hashes ``h0``, ``h1``)."""
+    if seq_kind == HALTON:
+        return frac_sum(halton(c, 0, halton_table), shift0), frac_sum(halton(c, 1, halton_table), shift1)
+    return hash_unit(h0, c), hash_unit(h1, c)
+
+
+@_inline
+def map_number(u0, fraction):
+    """A mixture's first number ``u0 < fraction`` rescaled for its map technique."""
+    return clamp(u0 / (fraction if fraction > 1e-300 else 1e-300), 0.0, MIX_TOP)
+
+
+@_inline
+def cosine_number(u0, fraction):
+    """A mixture's first number ``u0 >= fraction`` rescaled for its cosine half."""
+    rest = 1.0 - fraction
+    return clamp((u0 - fraction) / (rest if rest > 1e-300 else 1e-300), 0.0, MIX_TOP)
+
+
+@_inline
+def draw_batch(j0, j1, start, seq_kind, halton_table, shift0, shift1, h0, h1, samp_kind, fraction, nx, ny, nz,
+               marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, rgb, shape, R, identity, col_cos, col_sin, step, bf, bi):
+    """The numbers of candidates ``j0`` to ``j1`` of a point (counters ``start + j``) and their
+    base samples from a large map's environment sampler, alone or in a mixture with the cosine
+    sampler (:func:`sample_env`, or the cosine half's direction), with the pixel's pdf and
+    radiance, stage by stage over all of them: the guide cells and search steps of the
+    conditional CDFs and the pixels' records of different candidates are independent loads, so
+    the core waits for their cache misses together instead of one after the other. The map
+    technique's candidates are listed (``bi[:, 3]``, the cosine half's in ``bi[:, 4]``), so that
+    no stage branches on the technique. The search takes ``steps_c`` steps (enough for the
+    widest guide cell): a step on a closed bracket leaves it as it is, so the bin is
+    :func:`invert_cdf`'s.
+
+    Writes ``bf[j - j0]``: (u0, u1, f0, x, y, z, pdf of the map technique, the pixel's r, g,
+    b, the cosine half's local z) float64, and ``bi[j - j0]``: (row, col, scratch, index of
+    the m-th candidate of the map technique, of the m-th of the cosine half) int64.
+    """
+    H, W, Gm, Gc, steps_c = shape[0], shape[1], shape[2], shape[3], shape[5]
+    n = j1 - j0
+    n_map = 0
+    for j in range(j0, j1):
+        b = j - j0
+        c = start + j
+        u0, u1 = numbers(c, seq_kind, halton_table, shift0, shift1, h0, h1)
+        bf[b, 0] = u0
+        bf[b, 1] = u1
+        if samp_kind == ENV or u0 < fraction:
+            v0 = u0 if samp_kind == ENV else map_number(u0, fraction)
+            row, bf[b, 2] = env_row(v0, marginal, m_guide, H, Gm)
+            cell = int(u1 * Gc)
+            if cell > Gc - 1:
+                cell = Gc - 1
+            cell += row * (Gc + 1)
+            bi[b, 0] = row
+            bi[b, 1] = c_guide[cell]
+            bi[b, 2] = c_guide[cell + 1]
+            bi[n_map, 3] = b
+            n_map += 1
+        else:  # the mixture's cosine half
+            x, y, z, lz = sample_cosine(cosine_number(u0, fraction), u1, nx, ny, nz)
+            bf[b, 3] = x
+            bf[b, 4] = y
+            bf[b, 5] = z
+            bf[b, 10] = lz
+            bi[b, 0], bi[b, 1] = env_pixel(x, y, z, R, H, W, cos_edges, col_cos, col_sin)
+            bi[b - n_map, 4] = b
+    for _ in range(steps_c):
+        for m in range(n_map):
+            b = m if samp_kind == ENV else bi[m, 3]
+            lo = bi[b, 1]
+            hi = bi[b, 2]
+            mid = (lo + hi + 1) >> 1
+            up = conditional[bi[b, 0] * (W + 1) + mid] <= bf[b, 1]
+            bi[b, 1] = mid if up else lo
+            bi[b, 2] = hi if up else mid - 1
+    for m in range(n_map):
+        b = m if samp_kind == ENV else bi[m, 3]
+        row = bi[b, 0]
+        col = bi[b, 1]
+        f1 = env_col_offset(bf[b, 1], row, col, conditional, W)
+        x, y, z = place_in_pixel(row, col, bf[b, 2], f1, cos_edges, R, identity, col_cos, col_sin, step)
+        bf[b, 3] = x
+        bf[b, 4] = y
+        bf[b, 5] = z
+        pixel_record(bf, b, row * W + col, pixel_pdf, rgb)
+    for m in range(n - n_map):  # the cosine half's
+        b = bi[m, 4]
+        pixel_record(bf, b, bi[b, 0] * W + bi[b, 1], pixel_pdf, rgb)
+
+
+@_inline
+def pixel_record(bf, b, pix, pixel_pdf, rgb):
+    """:func:`draw_batch`'s record of a candidate's pixel: its pdf and radiance."""
+    bf[b, 6] = pixel_pdf[pix]
+    bf[b, 7] = rgb[pix, 0]
+    bf[b, 8] = rgb[pix, 1]
+    bf[b, 9] = rgb[pix, 2]
 
 
 @_inline
@@ -598,7 +722,7 @@ def draw_round(
     point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
     rule_kind, current, cells, stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
     share, share_w, gcells, gtot, gcurrent,
-    ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark,
+    ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark, bf, bi,
 ):
     """One round of K candidates for every active slot of a group: numbers, base sample,
     support test, acceptance, roulette, and append of the kept rays.
@@ -655,6 +779,10 @@ def draw_round(
             int64 output, the buffer index of the slot's candidate 0 (-1: not traced).
         skip_dark: whether a candidate toward a black pixel is counted without a ray (no
             emitting mesh: its value is 0 whatever it hits; ``estimator.dark_rays``).
+        bf, bi: (BATCH, 11) float64 and (BATCH, 5) int64 scratch of :func:`draw_batch`, which
+            then draws the samples of the environment sampler (alone or in a mixture); None
+            (Numba then compiles a version without it) to draw them one by one, as for a map
+            of fewer than :data:`BATCH_PIXELS` pixels.
 
     Returns:
         Rays written to the buffers; -1 if an acceptance is not in (0, 1] (NaN included).
@@ -736,12 +864,17 @@ def draw_round(
                 break
             n_counted += 1
             c = start + j
-            if seq_kind == HALTON:
-                u0 = frac_sum(halton(c, 0, halton_table), shift0)
-                u1 = frac_sum(halton(c, 1, halton_table), shift1)
+            if bf is not None:  # a large map's numbers and samples: from draw_batch
+                b_j = j % BATCH
+                if b_j == 0:  # the numbers and samples of the next BATCH candidates
+                    draw_batch(
+                        j, min(j + BATCH, k_max), start, seq_kind, halton_table, shift0, shift1, h0, h1, samp_kind, fraction, nx, ny, nz,
+                        marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, rgb, shape, R, identity, col_cos, col_sin, step, bf, bi,
+                    )
+                u0 = bf[b_j, 0]
+                u1 = bf[b_j, 1]
             else:
-                u0 = hash_unit(h0, c)
-                u1 = hash_unit(h1, c)
+                u0, u1 = numbers(c, seq_kind, halton_table, shift0, shift1, h0, h1)
             # Base sample; (er, ec) is the environment pixel of the direction. The map technique
             # (environment or product sampler) is written once for ENV and for MIXTURE's map half.
             if samp_kind == COSINE:
@@ -751,11 +884,11 @@ def draw_round(
             else:
                 mapped = samp_kind == ENV or u0 < fraction
                 lz = 0.0
-                if mapped:
-                    v0 = u0
-                    if samp_kind == MIXTURE:
-                        v0 = u0 / (fraction if fraction > 1e-300 else 1e-300)
-                        v0 = clamp(v0, 0.0, MIX_TOP)
+                if bf is not None:  # draw_batch's sample, of either technique
+                    x, y, z, pa, lz = bf[b_j, 3], bf[b_j, 4], bf[b_j, 5], bf[b_j, 6], bf[b_j, 10]
+                    er, ec = bi[b_j, 0], bi[b_j, 1]
+                elif mapped:
+                    v0 = u0 if samp_kind == ENV else map_number(u0, fraction)
                     if ps is not None:
                         x, y, z, er, ec, pa = sample_product(
                             v0, u1, b, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_ratio,
@@ -765,10 +898,7 @@ def draw_round(
                         x, y, z, er, ec = sample_env(v0, u1, marginal, m_guide, conditional, c_guide, cos_edges, H, W, Gm, Gc, R, identity, col_cos, col_sin, step)
                         pa = pixel_pdf[er * W + ec]
                 else:  # MIXTURE's cosine half
-                    rest = 1.0 - fraction
-                    v0 = (u0 - fraction) / (rest if rest > 1e-300 else 1e-300)
-                    v0 = clamp(v0, 0.0, MIX_TOP)
-                    x, y, z, lz = sample_cosine(v0, u1, nx, ny, nz)
+                    x, y, z, lz = sample_cosine(cosine_number(u0, fraction), u1, nx, ny, nz)
                     er, ec = env_pixel(x, y, z, R, H, W, cos_edges, col_cos, col_sin)
                     if ps is not None:
                         pa = product_pdf(b, er * W + ec, ps, cr_cdf, cc_cdf, bin_total, pixel_cell, pixel_ratio)
@@ -790,7 +920,11 @@ def draw_round(
             if er < 0:
                 er, ec = env_pixel(x, y, z, R, H, W, cos_edges, col_cos, col_sin)
             pix = er * W + ec
-            if skip_dark and rgb[pix, 0] == 0 and rgb[pix, 1] == 0 and rgb[pix, 2] == 0:
+            if bf is not None:  # (draw_batch's)
+                L0, L1, L2 = np.float32(bf[b_j, 7]), np.float32(bf[b_j, 8]), np.float32(bf[b_j, 9])
+            else:
+                L0, L1, L2 = rgb[pix, 0], rgb[pix, 1], rgb[pix, 2]
+            if skip_dark and L0 == 0 and L1 == 0 and L2 == 0:
                 continue  # value 0 whatever it hits: counted, not traced
             theta, phi = 0.0, 0.0
             if fine_levels:
@@ -857,9 +991,9 @@ def draw_round(
                 ray_bw[n_rays] = bw
                 ray_a[n_rays] = a
             ray_w[n_rays] = bw / a
-            ray_Le[n_rays, 0] = rgb[pix, 0]
-            ray_Le[n_rays, 1] = rgb[pix, 1]
-            ray_Le[n_rays, 2] = rgb[pix, 2]
+            ray_Le[n_rays, 0] = L0
+            ray_Le[n_rays, 1] = L1
+            ray_Le[n_rays, 2] = L2
             n_rays += 1
             kept += 1
         counted[g] = n_counted
@@ -1158,7 +1292,7 @@ def run_groups(
     point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
     rule_kind, current, cells, stats, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
     share, share_w, gcells, gtot, gcurrent,
-    ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark,
+    ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark, bf, bi,
     count, shift, sum1, sum2, n_traced, traced_buffer, check, deferred,
     pilot_K, pilot_keys, pilot_goal, pilot_done, p_count, p_shift, p_sum1, p_sum2, p_traced, pilot_stats, pilot_active,
     emissive, face_radiance, scene, occluded8, intersect8, hit, rayhit, timed, clock, timespec, seconds,
@@ -1249,7 +1383,7 @@ def run_groups(
             point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
             kind, current, cells, st, rule_f, heights, offsets, a_min, row_terms, col_cells, nested,
             share, share_w, gcells, gtot, gcurrent,
-            ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark,
+            ray_slot, ray_o, ray_d, ray_wi, ray_er, ray_ec, ray_w, ray_bw, ray_a, ray_Le, counted, first_ray, skip_dark, bf, bi,
         )
         if n < 0:
             return -1
