@@ -288,9 +288,9 @@ def draw_batch(j0, j1, start, seq_kind, halton_table, shift0, shift1, h0, h1, sa
     conditional CDFs and the pixels' records of different candidates are independent loads, so
     the core waits for their cache misses together instead of one after the other. The map
     technique's candidates are listed (``bi[:, 3]``, the cosine half's in ``bi[:, 4]``), so that
-    no stage branches on the technique. The search takes ``steps_c`` steps (enough for the
-    widest guide cell): a step on a closed bracket leaves it as it is, so the bin is
-    :func:`invert_cdf`'s.
+    no stage branches on the technique. The search takes up to ``steps_c`` steps (enough for the
+    widest guide cell), until every bracket has closed: a step on a closed bracket leaves it as
+    it is, so the bin is :func:`invert_cdf`'s.
 
     Writes ``bf[j - j0]``: (u0, u1, f0, x, y, z, pdf of the map technique, the pixel's r, g,
     b, the cosine half's local z) float64, and ``bi[j - j0]``: (row, col, scratch, index of
@@ -299,6 +299,7 @@ def draw_batch(j0, j1, start, seq_kind, halton_table, shift0, shift1, h0, h1, sa
     H, W, Gm, Gc, steps_c = shape[0], shape[1], shape[2], shape[3], shape[5]
     n = j1 - j0
     n_map = 0
+    n_open = 0  # brackets not yet closed
     for j in range(j0, j1):
         b = j - j0
         c = start + j
@@ -315,6 +316,7 @@ def draw_batch(j0, j1, start, seq_kind, halton_table, shift0, shift1, h0, h1, sa
             bi[b, 0] = row
             bi[b, 1] = c_guide[cell]
             bi[b, 2] = c_guide[cell + 1]
+            n_open += bi[b, 1] < bi[b, 2]
             bi[n_map, 3] = b
             n_map += 1
         else:  # the mixture's cosine half
@@ -326,14 +328,20 @@ def draw_batch(j0, j1, start, seq_kind, halton_table, shift0, shift1, h0, h1, sa
             bi[b, 0], bi[b, 1] = env_pixel(x, y, z, R, H, W, cos_edges, col_cos, col_sin)
             bi[b - n_map, 4] = b
     for _ in range(steps_c):
+        if n_open == 0:
+            break
+        n_open = 0
         for m in range(n_map):
             b = m if samp_kind == ENV else bi[m, 3]
             lo = bi[b, 1]
             hi = bi[b, 2]
             mid = (lo + hi + 1) >> 1
             up = conditional[bi[b, 0] * (W + 1) + mid] <= bf[b, 1]
-            bi[b, 1] = mid if up else lo
-            bi[b, 2] = hi if up else mid - 1
+            lo = mid if up else lo
+            hi = hi if up else mid - 1
+            bi[b, 1] = lo
+            bi[b, 2] = hi
+            n_open += lo < hi
     for m in range(n_map):
         b = m if samp_kind == ENV else bi[m, 3]
         row = bi[b, 0]
