@@ -3,7 +3,7 @@
     python benchmarks/map_size.py [--heights 64 256 1024 2048] [--skies sun clouds] [--points-per-side 32] [--candidates 256] [--repeat 5] [--json PATH]
 
 A lat-long map of H x 2H pixels keeps the environment sampler's tables (the conditional CDFs,
-their guide tables, the pixels' pdfs and radiance: about 60 bytes a pixel) in cache only while it
+their guide tables, the pixels' pdfs and radiance: about 40 bytes a pixel) in cache only while it
 is small; a larger map's candidates each wait for several cache misses. The engine then draws a
 point's candidates in batches of 32, stage by stage (``kernels.draw_batch``), from
 ``kernels.BATCH_PIXELS`` pixels on. For every sky and map height, in the window room (1024
