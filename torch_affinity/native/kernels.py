@@ -278,7 +278,7 @@ def cosine_number(u0, fraction):
     return clamp((u0 - fraction) / (rest if rest > 1e-300 else 1e-300), 0.0, MIX_TOP)
 
 
-@_inline
+@_jit
 def draw_batch(j0, j1, start, seq_kind, halton_table, shift0, shift1, h0, h1, samp_kind, fraction, nx, ny, nz,
                marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, rgb, shape, R, identity, col_cos, col_sin, step, bf, bi):
     """The numbers of candidates ``j0`` to ``j1`` of a point (counters ``start + j``) and their
@@ -290,7 +290,8 @@ def draw_batch(j0, j1, start, seq_kind, halton_table, shift0, shift1, h0, h1, sa
     technique's candidates are listed (``bi[:, 3]``, the cosine half's in ``bi[:, 4]``), so that
     no stage branches on the technique. The search takes up to ``steps_c`` steps (enough for the
     widest guide cell), until every bracket has closed: a step on a closed bracket leaves it as
-    it is, so the bin is :func:`invert_cdf`'s.
+    it is, so the bin is :func:`invert_cdf`'s. Compiled on its own, not inlined: one version
+    for every kind of loop that calls it (a call per 32 candidates).
 
     Writes ``bf[j - j0]``: (u0, u1, f0, x, y, z, pdf of the map technique, the pixel's r, g,
     b, the cosine half's local z) float64, and ``bi[j - j0]``: (row, col, scratch, index of
