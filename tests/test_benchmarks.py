@@ -1,6 +1,8 @@
-"""The efficiency benchmark end to end, at a tiny size: its JSON has every sampler's figures, and
-``--triangles`` (each scene's triangles split on their own planes) changes the rays' cost only:
-every sampler's error, traced and candidate counts are the same to the bit."""
+"""The benchmarks end to end, at a tiny size. Efficiency: its JSON has every sampler's figures,
+and ``--triangles`` (each scene's triangles split on their own planes) changes the rays' cost
+only: every sampler's error, traced and candidate counts are the same to the bit. Map size: both
+paths run on both skies (the benchmark itself asserts their estimates equal) and the engine's
+threshold is restored."""
 
 from __future__ import annotations
 
@@ -14,15 +16,29 @@ from conftest import REPO
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def load_efficiency():
-    spec = importlib.util.spec_from_file_location("efficiency", REPO / "benchmarks" / "efficiency.py")
+def load_benchmark(name: str):
+    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
 
+def test_map_size_benchmark_runs_both_paths(tmp_path) -> None:
+    from torch_affinity.native import kernels
+
+    threshold = kernels.BATCH_PIXELS
+    out = tmp_path / "maps.json"
+    load_benchmark("map_size").main(["--heights", "16", "--points-per-side", "4", "--candidates", "8", "--repeat", "1", "--json", str(out)])
+    maps = json.loads(out.read_text())["maps"]
+    assert set(maps) == {"sun 16", "clouds 16"}
+    for row in maps.values():
+        assert set(row) == {"env", "mis", "affinity(env)", "affinity(mis)"}
+        assert all(v["batches_seconds"] > 0 and v["one_by_one_seconds"] > 0 for v in row.values())
+    assert kernels.BATCH_PIXELS == threshold
+
+
 def test_efficiency_benchmark_runs_and_triangles_change_no_answer(tmp_path, capsys) -> None:
-    efficiency = load_efficiency()
+    efficiency = load_benchmark("efficiency")
     common = ["--scenes", "window_room", "--budgets", "16", "--seeds", "1", "--extra-timings", "0", "--points-per-side", "4", "--reference", "128"]
     runs = {}
     for name, extra in (("plain", []), ("split", ["--triangles", "2000"])):
@@ -49,7 +65,7 @@ def test_efficiency_benchmark_measures_your_own_files(tmp_path, capsys) -> None:
     ``--points`` alone are refused."""
     from torch_affinity.cli import main as cli
 
-    efficiency = load_efficiency()
+    efficiency = load_benchmark("efficiency")
     assert cli(["example", str(tmp_path / "room"), "--scene", "window_room", "--points-per-side", "4"]) == 0
     files = ["--env", str(tmp_path / "room" / "env.exr"), "--points", str(tmp_path / "room" / "points.npz"), "--mesh", str(tmp_path / "room" / "scene.glb")]
     common = ["--budgets", "16", "--seeds", "1", "--extra-timings", "0", "--reference", "128"]
