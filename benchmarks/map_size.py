@@ -6,7 +6,8 @@ A lat-long map of H x 2H pixels keeps the environment sampler's tables (the cond
 their guide tables, the pixels' pdfs and radiance: about 40 bytes a pixel) in cache only while it
 is small; a larger map's candidates each wait for several cache misses. The engine then draws a
 point's candidates in batches of 32, stage by stage (``kernels.draw_batch``), from
-``kernels.BATCH_PIXELS`` pixels on. For every sky and map height, in the window room (1024
+``kernels.BATCH_PIXELS`` pixels on (``draw_product_batch`` for the product sampler). For every
+sky and map height, in the window room (1024
 points, the scene's own occluders), each sampler's gather is timed with the batches and with the
 map drawn one by one (the path of a small map), alternating, best of ``--repeat``; the estimates
 are identical (asserted). Ratios > 1: the batches are faster. Skies: ``sun``, ``sky_map(H)``, whose
@@ -47,7 +48,11 @@ def measure(heights: list[int], skies: list[str], points_per_side: int, candidat
             env = ta.EnvironmentMap(sky(kind, H))
             env_s, cos_s = ta.EnvironmentSampler(env), ta.CosineSampler(env)
             mis = ta.MixtureSampler(env_s, cos_s, 0.5)
-            chosen = {"env": env_s, "mis": mis, "affinity(env)": ta.AffinitySampler(env_s), "affinity(mis)": ta.AffinitySampler(mis)}
+            product = ta.ProductSampler(env)
+            chosen = {
+                "env": env_s, "mis": mis, "affinity(env)": ta.AffinitySampler(env_s), "affinity(mis)": ta.AffinitySampler(mis),
+                "product": product, "product-mis": ta.MixtureSampler(product, cos_s, 0.5),
+            }
             row = {}
             for label, sampler in chosen.items():
                 times: dict[str, list[float]] = {"batches": [], "one_by_one": []}

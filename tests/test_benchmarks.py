@@ -32,7 +32,7 @@ def test_map_size_benchmark_runs_both_paths(tmp_path) -> None:
     maps = json.loads(out.read_text())["maps"]
     assert set(maps) == {"sun 16", "clouds 16"}
     for row in maps.values():
-        assert set(row) == {"env", "mis", "affinity(env)", "affinity(mis)"}
+        assert set(row) == {"env", "mis", "affinity(env)", "affinity(mis)", "product", "product-mis"}
         assert all(v["batches_seconds"] > 0 and v["one_by_one_seconds"] > 0 for v in row.values())
     assert kernels.BATCH_PIXELS == threshold
 

@@ -531,8 +531,8 @@ def run(
         pilot_args = (0, keys, goal_np, done, sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced)
 
     held: dict[int, _Workspace] = {}  # each worker thread's workspace, for all of its tasks
-    # A large map's environment-sampler samples are drawn in batches (kernels.draw_batch).
-    batched = base.sampler is not None and not product and H * W >= K.BATCH_PIXELS
+    # A large map's samples of the map technique are drawn in batches (kernels.draw_batch).
+    batched = base.sampler is not None and H * W >= K.BATCH_PIXELS
 
     def run_points(begin: int, end: int) -> None:
         """Run the groups of points ``begin`` to ``end`` (whole groups) on this thread, in calls

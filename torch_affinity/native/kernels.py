@@ -405,6 +405,89 @@ def sample_product(u0, u1, b, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr
     return x, y, z, row, col, pdf
 
 
+@_jit
+def draw_product_batch(j0, j1, start, seq_kind, halton_table, shift0, shift1, h0, h1, samp_kind, fraction, nx, ny, nz, b,
+                       ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
+                       cos_edges, rgb, H, W, R, identity, col_cos, col_sin, step, bf, bi):
+    """:func:`draw_batch` for the product sampler (alone or in a mixture with the cosine
+    sampler) of a point of normal bin ``b``: :func:`sample_product`'s four table inversions,
+    each a stage over the batch (a candidate's next table depends on the last one's bin, other
+    candidates' do not), then the pixels' pdfs and radiance; the cosine half's pdfs
+    (:func:`product_pdf`) last. The same operations per candidate as drawing it alone.
+
+    Writes ``bf`` and ``bi`` as :func:`draw_batch` (``bf[:, 3:5]``, ``bf[:, 6]`` and
+    ``bi[:, :3]`` hold the stages' partial results until the last).
+    """
+    Hc, Wc, bh, bw = ps[1], ps[2], ps[3], ps[4]
+    n = j1 - j0
+    n_map = 0
+    for j in range(j0, j1):
+        k = j - j0
+        u0, u1 = numbers(start + j, seq_kind, halton_table, shift0, shift1, h0, h1)
+        bf[k, 0] = u0
+        bf[k, 1] = u1
+        if samp_kind == ENV or u0 < fraction:
+            v0 = u0 if samp_kind == ENV else map_number(u0, fraction)
+            r, f0, p_row = invert_table(cr_cdf, cr_guide, v0, b, Hc, ps[5])
+            bi[k, 0] = r
+            bf[k, 2] = min(f0, INSIDE)
+            bf[k, 3] = p_row
+            bi[n_map, 3] = k
+            n_map += 1
+        else:  # the mixture's cosine half
+            x, y, z, lz = sample_cosine(cosine_number(u0, fraction), u1, nx, ny, nz)
+            bf[k, 3] = x
+            bf[k, 4] = y
+            bf[k, 5] = z
+            bf[k, 10] = lz
+            bi[k, 0], bi[k, 1] = env_pixel(x, y, z, R, H, W, cos_edges, col_cos, col_sin)
+            bi[k - n_map, 4] = k
+    for m in range(n_map):
+        k = m if samp_kind == ENV else bi[m, 3]
+        q, f1, p_col = invert_table(cc_cdf, cc_guide, bf[k, 1], b * Hc + bi[k, 0], Wc, ps[6])
+        bi[k, 1] = q
+        bf[k, 6] = min(f1, INSIDE)
+        bf[k, 4] = p_col
+    fine = bh > 1 or bw > 1  # (one-pixel cells: the CDF [0, 1] returns the offset unchanged)
+    if fine:
+        for m in range(n_map):
+            k = m if samp_kind == ENV else bi[m, 3]
+            cell = bi[k, 0] * Wc + bi[k, 1]
+            i, bf[k, 2], _ = invert_table(fr_cdf, fr_guide, bf[k, 2], cell, bh, ps[7])
+            bi[k, 2] = i
+    for m in range(n_map):
+        k = m if samp_kind == ENV else bi[m, 3]
+        r, q = bi[k, 0], bi[k, 1]
+        f0, f1 = bf[k, 2], bf[k, 6]
+        i, j = 0, 0
+        if fine:
+            i = bi[k, 2]
+            j, f1, _ = invert_table(fc_cdf, fc_guide, f1, (r * Wc + q) * bh + i, bw, ps[8])
+        row = min(row_start[r] + i, H - 1)
+        col = min(col_start[q] + j, W - 1)
+        if row != H - 1:
+            f0 = min(f0, INSIDE)
+        f1 = min(f1, INSIDE)
+        x, y, z = place_in_pixel(row, col, f0, f1, cos_edges, R, identity, col_cos, col_sin, step)
+        pix = row * W + col
+        bf[k, 6] = bf[k, 3] * bf[k, 4] * pixel_ratio[pix] if bin_total[b] > 0 else 0.0
+        bf[k, 3] = x
+        bf[k, 4] = y
+        bf[k, 5] = z
+        bi[k, 0] = row
+        bi[k, 1] = col
+        bf[k, 7] = rgb[pix, 0]
+        bf[k, 8] = rgb[pix, 1]
+        bf[k, 9] = rgb[pix, 2]
+    for m in range(n - n_map):  # the cosine half's
+        k = bi[m, 4]
+        pix = bi[k, 0] * W + bi[k, 1]
+        bf[k, 6] = product_pdf(b, pix, ps, cr_cdf, cc_cdf, bin_total, pixel_cell, pixel_ratio)
+        bf[k, 7] = rgb[pix, 0]
+        bf[k, 8] = rgb[pix, 1]
+        bf[k, 9] = rgb[pix, 2]
+
+
 @_inline
 def product_pdf(b, pixel, ps, cr_cdf, cc_cdf, bin_total, pixel_cell, pixel_ratio):
     """``samplers.product._pdf_at``: the product pdf of a direction in ``pixel`` for bin ``b``."""
@@ -876,10 +959,17 @@ def draw_round(
             if bf is not None:  # a large map's numbers and samples: from draw_batch
                 b_j = j % BATCH
                 if b_j == 0:  # the numbers and samples of the next BATCH candidates
-                    draw_batch(
-                        j, min(j + BATCH, k_max), start, seq_kind, halton_table, shift0, shift1, h0, h1, samp_kind, fraction, nx, ny, nz,
-                        marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, rgb, shape, R, identity, col_cos, col_sin, step, bf, bi,
-                    )
+                    if ps is not None:
+                        draw_product_batch(
+                            j, min(j + BATCH, k_max), start, seq_kind, halton_table, shift0, shift1, h0, h1, samp_kind, fraction, nx, ny, nz, b, ps,
+                            cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
+                            cos_edges, rgb, H, W, R, identity, col_cos, col_sin, step, bf, bi,
+                        )
+                    else:
+                        draw_batch(
+                            j, min(j + BATCH, k_max), start, seq_kind, halton_table, shift0, shift1, h0, h1, samp_kind, fraction, nx, ny, nz,
+                            marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, rgb, shape, R, identity, col_cos, col_sin, step, bf, bi,
+                        )
                 u0 = bf[b_j, 0]
                 u1 = bf[b_j, 1]
             else:
