@@ -253,7 +253,8 @@ BATCH = 32
 
 BATCH_PIXELS = 1 << 15
 """Fewest pixels of an environment map whose samples the engine draws in batches
-(:func:`draw_batch`); a smaller map's tables stay in cache, where batches only add work."""
+(:func:`draw_batch`, :func:`draw_product_batch`); a smaller map's tables stay in cache, where
+batches only add work."""
 
 
 @_inline
@@ -294,7 +295,7 @@ def draw_batch(j0, j1, start, seq_kind, halton_table, shift0, shift1, h0, h1, sa
     for every kind of loop that calls it (a call per 32 candidates).
 
     Writes ``bf[j - j0]``: (u0, u1, f0, x, y, z, pdf of the map technique, the pixel's r, g,
-    b, the cosine half's local z) float64, and ``bi[j - j0]``: (row, col, scratch, index of
+    k, the cosine half's local z) float64, and ``bi[j - j0]``: (row, col, scratch, index of
     the m-th candidate of the map technique, of the m-th of the cosine half) int64.
     """
     H, W, Gm, Gc, steps_c = shape[0], shape[1], shape[2], shape[3], shape[5]
@@ -302,69 +303,71 @@ def draw_batch(j0, j1, start, seq_kind, halton_table, shift0, shift1, h0, h1, sa
     n_map = 0
     n_open = 0  # brackets not yet closed
     for j in range(j0, j1):
-        b = j - j0
+        k = j - j0
         c = start + j
         u0, u1 = numbers(c, seq_kind, halton_table, shift0, shift1, h0, h1)
-        bf[b, 0] = u0
-        bf[b, 1] = u1
+        bf[k, 0] = u0
+        bf[k, 1] = u1
         if samp_kind == ENV or u0 < fraction:
             v0 = u0 if samp_kind == ENV else map_number(u0, fraction)
-            row, bf[b, 2] = env_row(v0, marginal, m_guide, H, Gm)
+            row, bf[k, 2] = env_row(v0, marginal, m_guide, H, Gm)
             cell = int(u1 * Gc)
             if cell > Gc - 1:
                 cell = Gc - 1
             cell += row * (Gc + 1)
-            bi[b, 0] = row
-            bi[b, 1] = c_guide[cell]
-            bi[b, 2] = c_guide[cell + 1]
-            n_open += bi[b, 1] < bi[b, 2]
-            bi[n_map, 3] = b
+            bi[k, 0] = row
+            bi[k, 1] = c_guide[cell]
+            bi[k, 2] = c_guide[cell + 1]
+            n_open += bi[k, 1] < bi[k, 2]
+            bi[n_map, 3] = k
             n_map += 1
         else:  # the mixture's cosine half
             x, y, z, lz = sample_cosine(cosine_number(u0, fraction), u1, nx, ny, nz)
-            bf[b, 3] = x
-            bf[b, 4] = y
-            bf[b, 5] = z
-            bf[b, 10] = lz
-            bi[b, 0], bi[b, 1] = env_pixel(x, y, z, R, H, W, cos_edges, col_cos, col_sin)
-            bi[b - n_map, 4] = b
+            bf[k, 3] = x
+            bf[k, 4] = y
+            bf[k, 5] = z
+            bf[k, 10] = lz
+            bi[k, 0], bi[k, 1] = env_pixel(x, y, z, R, H, W, cos_edges, col_cos, col_sin)
+            bi[k - n_map, 4] = k
     for _ in range(steps_c):
         if n_open == 0:
             break
         n_open = 0
         for m in range(n_map):
-            b = m if samp_kind == ENV else bi[m, 3]
-            lo = bi[b, 1]
-            hi = bi[b, 2]
+            k = m if samp_kind == ENV else bi[m, 3]
+            lo = bi[k, 1]
+            hi = bi[k, 2]
             mid = (lo + hi + 1) >> 1
-            up = conditional[bi[b, 0] * (W + 1) + mid] <= bf[b, 1]
+            up = conditional[bi[k, 0] * (W + 1) + mid] <= bf[k, 1]
             lo = mid if up else lo
             hi = hi if up else mid - 1
-            bi[b, 1] = lo
-            bi[b, 2] = hi
+            bi[k, 1] = lo
+            bi[k, 2] = hi
             n_open += lo < hi
     for m in range(n_map):
-        b = m if samp_kind == ENV else bi[m, 3]
-        row = bi[b, 0]
-        col = bi[b, 1]
-        f1 = env_col_offset(bf[b, 1], row, col, conditional, W)
-        x, y, z = place_in_pixel(row, col, bf[b, 2], f1, cos_edges, R, identity, col_cos, col_sin, step)
-        bf[b, 3] = x
-        bf[b, 4] = y
-        bf[b, 5] = z
-        pixel_record(bf, b, row * W + col, pixel_pdf, rgb)
+        k = m if samp_kind == ENV else bi[m, 3]
+        row = bi[k, 0]
+        col = bi[k, 1]
+        f1 = env_col_offset(bf[k, 1], row, col, conditional, W)
+        x, y, z = place_in_pixel(row, col, bf[k, 2], f1, cos_edges, R, identity, col_cos, col_sin, step)
+        bf[k, 3] = x
+        bf[k, 4] = y
+        bf[k, 5] = z
+        pixel_record(bf, k, row * W + col, pixel_pdf[row * W + col], rgb)
     for m in range(n - n_map):  # the cosine half's
-        b = bi[m, 4]
-        pixel_record(bf, b, bi[b, 0] * W + bi[b, 1], pixel_pdf, rgb)
+        k = bi[m, 4]
+        pix = bi[k, 0] * W + bi[k, 1]
+        pixel_record(bf, k, pix, pixel_pdf[pix], rgb)
 
 
 @_inline
-def pixel_record(bf, b, pix, pixel_pdf, rgb):
-    """:func:`draw_batch`'s record of a candidate's pixel: its pdf and radiance."""
-    bf[b, 6] = pixel_pdf[pix]
-    bf[b, 7] = rgb[pix, 0]
-    bf[b, 8] = rgb[pix, 1]
-    bf[b, 9] = rgb[pix, 2]
+def pixel_record(bf, k, pix, pdf, rgb):
+    """A batch's record of candidate ``k``'s pixel ``pix``: the map technique's pdf there and
+    the pixel's radiance."""
+    bf[k, 6] = pdf
+    bf[k, 7] = rgb[pix, 0]
+    bf[k, 8] = rgb[pix, 1]
+    bf[k, 9] = rgb[pix, 2]
 
 
 @_inline
@@ -470,22 +473,16 @@ def draw_product_batch(j0, j1, start, seq_kind, halton_table, shift0, shift1, h0
         f1 = min(f1, INSIDE)
         x, y, z = place_in_pixel(row, col, f0, f1, cos_edges, R, identity, col_cos, col_sin, step)
         pix = row * W + col
-        bf[k, 6] = bf[k, 3] * bf[k, 4] * pixel_ratio[pix] if bin_total[b] > 0 else 0.0
+        pixel_record(bf, k, pix, bf[k, 3] * bf[k, 4] * pixel_ratio[pix] if bin_total[b] > 0 else 0.0, rgb)
         bf[k, 3] = x
         bf[k, 4] = y
         bf[k, 5] = z
         bi[k, 0] = row
         bi[k, 1] = col
-        bf[k, 7] = rgb[pix, 0]
-        bf[k, 8] = rgb[pix, 1]
-        bf[k, 9] = rgb[pix, 2]
     for m in range(n - n_map):  # the cosine half's
         k = bi[m, 4]
         pix = bi[k, 0] * W + bi[k, 1]
-        bf[k, 6] = product_pdf(b, pix, ps, cr_cdf, cc_cdf, bin_total, pixel_cell, pixel_ratio)
-        bf[k, 7] = rgb[pix, 0]
-        bf[k, 8] = rgb[pix, 1]
-        bf[k, 9] = rgb[pix, 2]
+        pixel_record(bf, k, pix, product_pdf(b, pix, ps, cr_cdf, cc_cdf, bin_total, pixel_cell, pixel_ratio), rgb)
 
 
 @_inline
@@ -871,10 +868,11 @@ def draw_round(
             int64 output, the buffer index of the slot's candidate 0 (-1: not traced).
         skip_dark: whether a candidate toward a black pixel is counted without a ray (no
             emitting mesh: its value is 0 whatever it hits; ``estimator.dark_rays``).
-        bf, bi: (BATCH, 11) float64 and (BATCH, 5) int64 scratch of :func:`draw_batch`, which
-            then draws the samples of the environment sampler (alone or in a mixture); None
-            (Numba then compiles a version without it) to draw them one by one, as for a map
-            of fewer than :data:`BATCH_PIXELS` pixels.
+        bf, bi: (BATCH, 11) float64 and (BATCH, 5) int64 scratch of :func:`draw_batch` (or
+            :func:`draw_product_batch`), which then draws the samples of the map technique and
+            the mixture's cosine half in batches; None (Numba then compiles a version without
+            them) to draw them one by one, as for a map of fewer than :data:`BATCH_PIXELS`
+            pixels.
 
     Returns:
         Rays written to the buffers; -1 if an acceptance is not in (0, 1] (NaN included).
