@@ -130,8 +130,8 @@ def test_samples_drawn_in_batches_agree(room, shadow, monkeypatch, sequence: str
 
 
 def test_a_large_rotated_map_with_black_pixels_agrees(room) -> None:
-    """A map of more than ``kernels.BATCH_PIXELS`` pixels (drawn in batches), rotated, with a
-    black patch (rays toward it are counted untraced)."""
+    """A map of more than ``kernels.BATCH_PIXELS`` pixels (drawn in batches, by the environment
+    and the product samplers), rotated, with a black patch (rays toward it are counted untraced)."""
     rgb = scenes.sky_map(160)
     rgb[20:40, 50:90] = 0.0
     env = ta.EnvironmentMap(rgb, ta.rotation_to_world("y", 47.0))
@@ -139,7 +139,8 @@ def test_a_large_rotated_map_with_black_pixels_agrees(room) -> None:
     scene = room.scene()
     env_s, cos_s = ta.EnvironmentSampler(env), ta.CosineSampler(env)
     group_mis = ta.AffinitySampler(ta.MixtureSampler(env_s, cos_s, 0.5), share="group")
-    for sampler in (env_s, ta.MixtureSampler(env_s, cos_s, 0.4), ta.AffinitySampler(env_s), group_mis):
+    product = ta.ProductSampler(env)
+    for sampler in (env_s, ta.MixtureSampler(env_s, cos_s, 0.4), ta.AffinitySampler(env_s), group_mis, product, ta.MixtureSampler(product, cos_s, 0.6)):
         kw = dict(seed=8, budget="traced")
         a = ta.gather_irradiance(scene, room.positions, room.normals, sampler, 48, engine="native", **kw)
         assert_same(a, ta.gather_irradiance(scene, room.positions, room.normals, sampler, 48, engine="torch", **kw))
