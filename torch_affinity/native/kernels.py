@@ -88,14 +88,20 @@ def frac_sum(a, b):
 
 
 @_inline
+def guide_cell(u, row, buckets):
+    """The index of ``u``'s cell in row ``row`` of guide tables of ``buckets`` cells."""
+    cell = int(u * buckets)
+    if cell > buckets - 1:
+        cell = buckets - 1
+    return cell + row * (buckets + 1)
+
+
+@_inline
 def invert_cdf(cdf, guide, u, row, bins, buckets):
     """``distribution.invert_cdf`` for one ``u``: the guide cell brackets the bin, then a binary
     search until the bracket closes (the reference's fixed step count only repeats the last
     step once it has closed: the same bin)."""
-    cell = int(u * buckets)
-    if cell > buckets - 1:
-        cell = buckets - 1
-    cell += row * (buckets + 1)
+    cell = guide_cell(u, row, buckets)
     lo = guide[cell]
     hi = guide[cell + 1]
     base = row * (bins + 1)
@@ -311,24 +317,15 @@ def draw_batch(j0, j1, start, seq_kind, halton_table, shift0, shift1, h0, h1, sa
         if samp_kind == ENV or u0 < fraction:
             v0 = u0 if samp_kind == ENV else map_number(u0, fraction)
             row, bf[k, 2] = env_row(v0, marginal, m_guide, H, Gm)
-            cell = int(u1 * Gc)
-            if cell > Gc - 1:
-                cell = Gc - 1
-            cell += row * (Gc + 1)
+            cell = guide_cell(u1, row, Gc)
             bi[k, 0] = row
             bi[k, 1] = c_guide[cell]
             bi[k, 2] = c_guide[cell + 1]
             n_open += bi[k, 1] < bi[k, 2]
             bi[n_map, 3] = k
             n_map += 1
-        else:  # the mixture's cosine half
-            x, y, z, lz = sample_cosine(cosine_number(u0, fraction), u1, nx, ny, nz)
-            bf[k, 3] = x
-            bf[k, 4] = y
-            bf[k, 5] = z
-            bf[k, 10] = lz
-            bi[k, 0], bi[k, 1] = env_pixel(x, y, z, R, H, W, cos_edges, col_cos, col_sin)
-            bi[k - n_map, 4] = k
+        else:
+            cosine_record(bf, bi, k, k - n_map, u0, u1, fraction, nx, ny, nz, R, H, W, cos_edges, col_cos, col_sin)
     for _ in range(steps_c):
         if n_open == 0:
             break
@@ -361,6 +358,19 @@ def draw_batch(j0, j1, start, seq_kind, halton_table, shift0, shift1, h0, h1, sa
 
 
 @_inline
+def cosine_record(bf, bi, k, m, u0, u1, fraction, nx, ny, nz, R, H, W, cos_edges, col_cos, col_sin):
+    """A batch's candidate ``k``, the ``m``-th of the mixture's cosine half: its direction,
+    local z and environment pixel, listed in ``bi[:, 4]``."""
+    x, y, z, lz = sample_cosine(cosine_number(u0, fraction), u1, nx, ny, nz)
+    bf[k, 3] = x
+    bf[k, 4] = y
+    bf[k, 5] = z
+    bf[k, 10] = lz
+    bi[k, 0], bi[k, 1] = env_pixel(x, y, z, R, H, W, cos_edges, col_cos, col_sin)
+    bi[m, 4] = k
+
+
+@_inline
 def pixel_record(bf, k, pix, pdf, rgb):
     """A batch's record of candidate ``k``'s pixel ``pix``: the map technique's pdf there and
     the pixel's radiance."""
@@ -381,6 +391,19 @@ def invert_table(cdf, guide, u, row, bins, buckets):
 
 
 @_inline
+def product_direction(r, q, i, j, f0, f1, row_start, col_start, cos_edges, H, W, R, identity, col_cos, col_sin, step):
+    """The end of :func:`sample_product`: the pixel (row, col) at fine bin (i, j) of coarse cell
+    (r, q) and the world direction at offsets ``f0``, ``f1`` in it. Returns ``(x, y, z, row, col)``."""
+    row = min(row_start[r] + i, H - 1)
+    col = min(col_start[q] + j, W - 1)
+    if row != H - 1:
+        f0 = min(f0, INSIDE)
+    f1 = min(f1, INSIDE)
+    x, y, z = place_in_pixel(row, col, f0, f1, cos_edges, R, identity, col_cos, col_sin, step)
+    return x, y, z, row, col
+
+
+@_inline
 def sample_product(u0, u1, b, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_ratio,
                    cos_edges, H, W, R, identity, col_cos, col_sin, step):
     """``samplers.product.ProductSampler.sample`` for one candidate of normal bin ``b``
@@ -398,12 +421,7 @@ def sample_product(u0, u1, b, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr
     if bh > 1 or bw > 1:  # (one-pixel cells: the CDF [0, 1] returns the offset unchanged)
         i, f0, _ = invert_table(fr_cdf, fr_guide, f0, cell, bh, ps[7])
         j, f1, _ = invert_table(fc_cdf, fc_guide, f1, cell * bh + i, bw, ps[8])
-    row = min(row_start[r] + i, H - 1)
-    col = min(col_start[q] + j, W - 1)
-    if row != H - 1:
-        f0 = min(f0, INSIDE)
-    f1 = min(f1, INSIDE)
-    x, y, z = place_in_pixel(row, col, f0, f1, cos_edges, R, identity, col_cos, col_sin, step)
+    x, y, z, row, col = product_direction(r, q, i, j, f0, f1, row_start, col_start, cos_edges, H, W, R, identity, col_cos, col_sin, step)
     pdf = p_row * p_col * pixel_ratio[row * W + col] if bin_total[b] > 0 else 0.0
     return x, y, z, row, col, pdf
 
@@ -437,14 +455,8 @@ def draw_product_batch(j0, j1, start, seq_kind, halton_table, shift0, shift1, h0
             bf[k, 3] = p_row
             bi[n_map, 3] = k
             n_map += 1
-        else:  # the mixture's cosine half
-            x, y, z, lz = sample_cosine(cosine_number(u0, fraction), u1, nx, ny, nz)
-            bf[k, 3] = x
-            bf[k, 4] = y
-            bf[k, 5] = z
-            bf[k, 10] = lz
-            bi[k, 0], bi[k, 1] = env_pixel(x, y, z, R, H, W, cos_edges, col_cos, col_sin)
-            bi[k - n_map, 4] = k
+        else:
+            cosine_record(bf, bi, k, k - n_map, u0, u1, fraction, nx, ny, nz, R, H, W, cos_edges, col_cos, col_sin)
     for m in range(n_map):
         k = m if samp_kind == ENV else bi[m, 3]
         q, f1, p_col = invert_table(cc_cdf, cc_guide, bf[k, 1], b * Hc + bi[k, 0], Wc, ps[6])
@@ -466,12 +478,7 @@ def draw_product_batch(j0, j1, start, seq_kind, halton_table, shift0, shift1, h0
         if fine:
             i = bi[k, 2]
             j, f1, _ = invert_table(fc_cdf, fc_guide, f1, (r * Wc + q) * bh + i, bw, ps[8])
-        row = min(row_start[r] + i, H - 1)
-        col = min(col_start[q] + j, W - 1)
-        if row != H - 1:
-            f0 = min(f0, INSIDE)
-        f1 = min(f1, INSIDE)
-        x, y, z = place_in_pixel(row, col, f0, f1, cos_edges, R, identity, col_cos, col_sin, step)
+        x, y, z, row, col = product_direction(r, q, i, j, f0, f1, row_start, col_start, cos_edges, H, W, R, identity, col_cos, col_sin, step)
         pix = row * W + col
         pixel_record(bf, k, pix, bf[k, 3] * bf[k, 4] * pixel_ratio[pix] if bin_total[b] > 0 else 0.0, rgb)
         bf[k, 3] = x
