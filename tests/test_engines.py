@@ -147,8 +147,8 @@ def test_a_large_rotated_map_with_black_pixels_agrees(room) -> None:
 
 
 def test_compilation_is_announced_for_new_kinds_of_gather_only(room, monkeypatch, capsys) -> None:
-    """The compiled loop's arguments of a gather: known types (compiled in this process) get no
-    message, types it was never compiled for (a float where a counter goes) get one."""
+    """The compiled loop's arguments of a gather: known types (in Numba's cache once the gather
+    ran) get no message, types it was never compiled for (a float where a counter goes) get one."""
     announce, seen = native._announce_compilation, []
     monkeypatch.setattr(native, "_announce_compilation", seen.append)
     ta.gather_irradiance(room.scene(), room.positions, room.normals, ta.EnvironmentSampler(room.env), 8, seed=0, engine="native")

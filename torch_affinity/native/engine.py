@@ -236,7 +236,7 @@ def _announce_compilation(args: tuple) -> None:
         cached = {tuple(key[0]) for key in K.run_groups._cache._cache_file._load_index()}
     except Exception:  # (Numba's cache index is not public: if it changes, no message)
         return
-    if types not in cached and types not in {tuple(sig) for sig in K.run_groups.signatures}:
+    if types not in cached:
         message = "compiling the native engine for this kind of gather (first time on this machine, 10-30 s; cached for later runs)"
         print(f"torch_affinity: {message}", file=sys.stderr)
 
