@@ -21,7 +21,10 @@ one run, and read the load average printed with them):
 (d) thread scaling 1 -> 2 of the environment and affinity gathers, and the torch engine's time
     on the same work;
 (e) a new process: import, first gather (loads the compiled engine from Numba's cache, or
-    compiles it on the first run on a machine), second gather.
+    compiles it on the first run on a machine), second gather;
+(f) small gathers (one candidate a point, 16 and all points, on the calling thread): the whole
+    call, and of it the compiled loop's passes; the rest is the Python around them (checks,
+    tables, sums to estimates).
 """
 
 from __future__ import annotations
@@ -127,6 +130,27 @@ print(json.dumps({{"import": t1 - t0, "first_gather": r1.seconds, "second_gather
     return result
 
 
+def small_calls(scene, pos, nrm, sampler, repeat: int) -> dict:
+    """The whole call of small gathers (one candidate a point, on the calling thread), best of
+    ``repeat``, and of it the compiled loop's own passes: what a call costs besides its work."""
+    out = {}
+    for P in (16, len(pos)):
+        p, n = pos[:P], nrm[:P]
+        goal = torch.ones(P, dtype=torch.int64)
+        p64, unit = check_points(p, n)
+        origins = offset_origins(p64, unit)
+        call = loop = float("inf")
+        for _ in range(repeat):
+            t = time.perf_counter()
+            ta.gather_irradiance(scene, p, n, sampler, 1, threads=1)
+            call = min(call, time.perf_counter() - t)
+            t = {}
+            native.run(scene, unit, origins, sampler, goal, goal, traced_budget=False, seed=0, sequence="halton", threads=1, timings=t)
+            loop = min(loop, sum(t.values()))
+        out[str(P)] = {"call_ms": call * 1e3, "loop_ms": loop * 1e3}
+    return out
+
+
 def measure(points_per_side: int, rays: int, affinity_rays: int, repeat: int) -> dict:
     built = sphere_shadow(points_per_side=points_per_side)
     scene = built.scene()
@@ -211,6 +235,7 @@ def measure(points_per_side: int, rays: int, affinity_rays: int, repeat: int) ->
         "env_thread_scaling": best["env_gather_1"] / best["env_gather"],
         "native_over_torch": best["affinity_torch"] / best["affinity_2"],
         "numbers_ns": numbers_ns(P, affinity_rays, repeat),
+        "small_calls": {"environment": small_calls(scene, pos, nrm, env, 20 * repeat), "efficient": small_calls(scene, pos, nrm, affinity, 20 * repeat)},
         "start_up": start_up(points_per_side, affinity_rays),
     }
 
@@ -241,6 +266,9 @@ def print_report(r: dict) -> None:
     print(f"\n(d) affinity gather: 1 thread {a['threads_1']:.3f} s, 2 threads {a['threads_2']:.3f} s (scaling {r['thread_scaling']:.2f}x; "
           f"environment gather {r['env_thread_scaling']:.2f}x); "
           f"torch engine {a['torch_engine']:.3f} s (native {r['native_over_torch']:.1f}x faster)")
+    for label, calls in r["small_calls"].items():
+        print(f"(f) {label} gather of one candidate a point, the whole call (of it the compiled loop): "
+              + ", ".join(f"{P} points {v['call_ms']:.2f} ms ({v['loop_ms']:.2f} ms)" for P, v in calls.items()))
     u = r["start_up"]
     print(f"(e) new process: import {u['import']:.2f} s, first gather {u['first_gather']:.3f} s, second {u['second_gather']:.3f} s, "
           f"whole process {u['process']:.2f} s" + (f"; stderr: {u['stderr']}" if u["stderr"] else ""))

@@ -161,6 +161,25 @@ def test_compilation_is_announced_for_new_kinds_of_gather_only(room, monkeypatch
     assert "compiling the native engine" in capsys.readouterr().err
 
 
+def test_a_rule_changed_after_a_gather_is_the_rule_that_runs(room) -> None:
+    """The native description of a rule is built once for each set of its parameters (its cell
+    tables cost about 0.1 ms a gather): a sampler whose rule is changed after a gather runs the
+    changed rule, exactly as a sampler built with it does, and the unchanged one runs as before."""
+    scene, p, n = room.scene(), room.positions, room.normals
+
+    def gather(sampler: ta.AffinitySampler) -> ta.GatherResult:
+        return ta.gather_irradiance(scene, p, n, sampler, 64, seed=3)
+
+    changed = ta.AffinitySampler(ta.EnvironmentSampler(room.env))
+    results = [gather(changed)]
+    for name, value in (("floor", 0.5), ("prior", 2.0)):
+        setattr(changed.rule, name, value)
+        results.append(gather(changed))
+        assert not torch.equal(results[-2].traced, results[-1].traced), name  # (each change matters here)
+    assert_same(results[-1], gather(ta.AffinitySampler(ta.EnvironmentSampler(room.env), floor=0.5, prior=2.0)))
+    assert_same(results[0], gather(ta.AffinitySampler(ta.EnvironmentSampler(room.env))))
+
+
 @pytest.mark.parametrize("threads,group", [(1, 1), (1, 7), (2, 3), (2, 128), (3, 1000)])
 def test_independent_of_threads_and_groups(room, threads: int, group: int) -> None:
     scene = room.scene()
@@ -254,7 +273,7 @@ def test_alternating_samplers_keep_their_workspaces(room, monkeypatch) -> None:
     monkeypatch.setattr(native, "KEPT_WORKSPACES_TOTAL", 1)  # room for the newest shape only
     ta.gather_irradiance(scene, room.positions, room.normals, made["env"](), 64, seed=1, threads=1)
     assert len(native._free_workspaces) == 1
-    assert native._kept_bytes == sum(native._workspace_bytes(w) for kept in native._free_workspaces.values() for w in kept)
+    assert native._kept_bytes == sum(w.nbytes for kept in native._free_workspaces.values() for w in kept)
 
 
 def test_a_worker_keeps_its_workspace_for_all_of_its_tasks(room, monkeypatch) -> None:

@@ -120,17 +120,22 @@ class Moments:
     @classmethod
     def from_sums(cls, count, shift, sum_, sum_sq) -> Moments:
         """Moments from the native engine's (P,) int64 counts and (P, 3) float64 sums (numpy)."""
-        m = cls(0)
+        m = cls.__new__(cls)  # (no empty tensors to throw away)
         m.count, m.shift, m.sum, m.sum_sq = (torch.from_numpy(a) for a in (count, shift, sum_, sum_sq))
         return m
 
     def mean_and_variance(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-point estimates (P, 3) and the estimated variance of each (``inf`` below 2 candidates)."""
-        m = self.count.to(torch.float64)[:, None]
-        mean = torch.where(m > 0, self.shift + self.sum / m.clamp_min(1), torch.zeros_like(self.sum))
-        centred = (self.sum_sq - self.sum * self.sum / m.clamp_min(1)).clamp_min(0.0)
-        var = torch.where(m > 1, centred / (m - 1).clamp_min(1) / m.clamp_min(1), torch.full_like(self.sum, float("inf")))
-        return mean, var
+        # (In numpy: the same IEEE operations as torch's, at a fifth of their call overhead.)
+        count = self.count.numpy()
+        m = np.maximum(count, 1).astype(np.float64)[:, None]
+        total = self.sum.numpy()
+        mean = self.shift.numpy() + total / m
+        mean[count == 0] = 0.0
+        centred = np.maximum(self.sum_sq.numpy() - total * total / m, 0.0)
+        var = centred / np.maximum(m - 1, 1) / m
+        var[count <= 1] = np.inf
+        return torch.from_numpy(mean), torch.from_numpy(var)
 
 
 def dark_rays(scene: Scene | None, Le: torch.Tensor) -> torch.Tensor | None:
@@ -203,6 +208,6 @@ def shade(
 
 def check_no_nan(result: GatherResult) -> GatherResult:
     """Raise ``RuntimeError`` if an estimate or a variance is NaN (a bug, never a user error)."""
-    if bool(torch.isnan(result.irradiance).any()) or bool(torch.isnan(result.variance).any()):
+    if np.isnan(result.irradiance.numpy()).any() or np.isnan(result.variance.numpy()).any():
         raise RuntimeError("internal error: the gather produced a NaN estimate; please report it")
     return result

@@ -232,22 +232,22 @@ def check_points(positions: object, normals: object) -> tuple[torch.Tensor, torc
     if positions.shape[0] != normals.shape[0]:
         raise ValueError(f"positions and normals differ in length: {positions.shape[0]} vs {normals.shape[0]}")
     positions, normals = positions.to(torch.float64), normals.to(torch.float64)
-    for name, t in (("positions", positions), ("normals", normals)):
-        bad = ~torch.isfinite(t).all(1)
-        if bool(bad.any()):
-            i = int(torch.nonzero(bad)[0])
+    for name, t in (("positions", positions), ("normals", normals)):  # (numpy: less call overhead)
+        finite = np.isfinite(t.numpy())
+        if not finite.all():
+            i = int(np.flatnonzero(~finite.all(1))[0])
             raise ValueError(f"{name}[{i}] is not finite: {t[i].tolist()}")
-    far = positions.abs().amax(1) > MAX_COORDINATE
-    if bool(far.any()):
-        i = int(torch.nonzero(far)[0])
+    far = np.abs(positions.numpy()) > MAX_COORDINATE
+    if far.any():
+        i = int(np.flatnonzero(far.any(1))[0])
         raise ValueError(
             f"positions[{i}] = {positions[i].tolist()} is too far from the origin: coordinates beyond {MAX_COORDINATE:.3g} "
             "overflow Embree's float32 intersection tests and make the ray-origin offset meaningless; move the scene nearer the origin"
         )
     length = normals.norm(dim=1)
-    bad = length < 1e-12
-    if bool(bad.any()):
-        i = int(torch.nonzero(bad)[0])
+    bad = length.numpy() < 1e-12
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
         raise ValueError(f"normals[{i}] has zero length: {normals[i].tolist()}")
     return positions, normals / length[:, None]
 

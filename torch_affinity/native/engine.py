@@ -65,6 +65,9 @@ TASKS_PER_THREAD = 8
 TASK_CANDIDATES = 1 << 20
 """Most candidates of a task (about 0.1 s): the last tasks of a big gather keep every thread busy."""
 
+CPUS = os.cpu_count() or 1
+"""The default worker threads (the CPU count, read once: the call costs about 20 us)."""
+
 SERIAL_CANDIDATES = 1 << 13
 """Candidates (the sum of the budgets, or of the caps with a traced-ray budget) up to which a
 gather runs on the calling thread: handing its tasks to the pool and waiting for them costs
@@ -140,28 +143,32 @@ def _rule(sampler, env: EnvironmentMap) -> _Rule | None:
     if not _runs_rule(sampler, env):
         return None
     shape = (env.height, env.width)
-    rule = None
     if not isinstance(sampler, AffinitySampler):
-        heights = [1]
-        kind, round_size, params, a_min = K.NO_RULE, None, np.array([0.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0]), [1.0]
-    else:
-        rule = sampler.rule
-        round_size = sampler.round_size
-        if type(rule) is PaperRule:
-            heights = level_heights(rule.height, rule.levels)
-            a_min = level_a_min(heights, rule.tol)
-            kind, params = K.PAPER, np.array([rule.prior, rule.tol, 0.0, 0.0, -1.0, -1.0, 0.0])
-        else:
-            heights, a_min = [rule.height], [1.0]
-            settle = -1.0 if rule.settle_after is None else float(rule.settle_after)
-            savings = -1.0 if rule.savings_after is None else float(rule.savings_after)
-            kind, params = K.EFFICIENT, np.array([rule.prior, 0.0, rule.floor, rule.cost, settle, savings, rule.min_savings])
+        return _described_rule((K.NO_RULE, None, 1, 1, 0.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0, 0, 0, False), shape)
+    rule = sampler.rule
+    if type(rule) is PaperRule:
+        return _described_rule((K.PAPER, sampler.round_size, rule.height, rule.levels, rule.prior, rule.tol, 0.0, 0.0, -1.0, -1.0, 0.0, 0, 0, False), shape)
+    settle = -1.0 if rule.settle_after is None else float(rule.settle_after)
+    savings = -1.0 if rule.savings_after is None else float(rule.savings_after)
+    return _described_rule(
+        (K.EFFICIENT, sampler.round_size, rule.height, 1, rule.prior, 0.0, rule.floor, rule.cost, settle, savings, rule.min_savings, rule.share, rule.pilot,
+         rule.equal_area),
+        shape,
+    )
+
+
+@functools.lru_cache(maxsize=64)
+def _described_rule(key: tuple, shape: tuple[int, int]) -> _Rule:
+    """:func:`_rule` of the rule ``key`` (kind, round size, height, levels, the 7 parameters,
+    share, pilot, equal-area cells) on a map of ``shape``: built once (its cell tables cost about
+    0.1 ms), then the same arrays, which the loop only reads."""
+    kind, round_size, height, levels, *params, share, pilot, equal_area = key
+    heights = level_heights(height, levels)
+    a_min = level_a_min(heights, params[1]) if kind == K.PAPER else [1.0] * len(heights)
     offsets = np.array(level_offsets(heights), np.int64)
-    rows, cols, nested = cell_tables(heights, shape, kind == K.EFFICIENT and rule.equal_area)
-    share = rule.share if kind == K.EFFICIENT else 0
-    pilot = rule.pilot if kind == K.EFFICIENT else 0
+    rows, cols, nested = cell_tables(heights, shape, equal_area)
     return _Rule(
-        kind, round_size, share, pilot, params.astype(np.float64), np.array(heights, np.int64), offsets, np.array(a_min, np.float64),
+        kind, round_size, share, pilot, np.array(params, np.float64), np.array(heights, np.int64), offsets, np.array(a_min, np.float64),
         np.stack([o + r.numpy() * (2 * h) for o, r, h in zip(offsets, rows, heights)]), torch.stack(cols).numpy(), np.array(nested, np.bool_),
     )
 
@@ -252,12 +259,23 @@ def _private(shape: int | tuple[int, ...], dtype: type) -> np.ndarray:
     a two-thread gather's time: 19.7 or 23.7 ms for the same work (window room, 1024 points,
     256 candidates; a copy of the origins placed elsewhere was the only difference), 18.3 ms with
     every array in lines of its own."""
-    shape = (shape,) if isinstance(shape, int) else shape
-    nbytes = math.prod(shape) * np.dtype(dtype).itemsize
-    padded = -(-max(nbytes, 1) // CACHE_LINE) * CACHE_LINE
-    raw = np.zeros(padded + CACHE_LINE, np.uint8)  # (np.zeros: pages mapped on first write)
+    return _private_arrays((shape, dtype))[0]
+
+
+def _private_arrays(*specs: tuple[int | tuple[int, ...], type]) -> list[np.ndarray]:
+    """Zeros of every ``(shape, dtype)`` of ``specs``, each in cache lines of its own
+    (:func:`_private`), carved from one allocation (a gather's dozen per-point arrays: one
+    allocation and one address instead of a dozen, about 70 us less a gather)."""
+    shapes = [(shape,) if isinstance(shape, int) else tuple(shape) for shape, _ in specs]
+    sizes = [math.prod(shape) * np.dtype(dtype).itemsize for shape, (_, dtype) in zip(shapes, specs)]
+    padded = [-(-max(n, 1) // CACHE_LINE) * CACHE_LINE for n in sizes]
+    raw = np.zeros(sum(padded) + CACHE_LINE, np.uint8)  # (np.zeros: pages mapped on first write)
     start = -raw.ctypes.data % CACHE_LINE
-    return raw[start:start + nbytes].view(dtype).reshape(shape)
+    arrays = []
+    for shape, (_, dtype), n, room in zip(shapes, specs, sizes, padded):
+        arrays.append(raw[start:start + n].view(dtype).reshape(shape))
+        start += room
+    return arrays
 
 
 def _private_copy(t: torch.Tensor, dtype: type) -> np.ndarray:
@@ -305,6 +323,7 @@ class _Workspace:
         self.gcurrent = _private(groups, np.float64)
         self.gcells = _private((groups * pixels if share else 1, 5), np.float64)
         self.gtot = _private((groups, 2), np.float64)
+        self.nbytes = sum(v.nbytes for v in vars(self).values() if isinstance(v, np.ndarray))
 
 
 KEPT_WORKSPACE_BYTES = 1 << 26
@@ -341,10 +360,6 @@ def _pool(threads: int) -> ThreadPoolExecutor:
         return pool
 
 
-def _workspace_bytes(ws: _Workspace) -> int:
-    return sum(v.nbytes for v in vars(ws).values() if isinstance(v, np.ndarray))
-
-
 def _take_workspace(shape: tuple[int, int, int, int]) -> _Workspace:
     """A workspace of ``shape`` (group, pixels, rays, share): a free one kept from an earlier
     group or gather (its maps are emptied by the epoch bumps, and its pages are already mapped:
@@ -354,7 +369,7 @@ def _take_workspace(shape: tuple[int, int, int, int]) -> _Workspace:
         free = _free_workspaces.get(shape)
         if free:
             ws = free.pop()
-            _kept_bytes -= _workspace_bytes(ws)
+            _kept_bytes -= ws.nbytes
             return ws
     return _Workspace(*shape)
 
@@ -369,10 +384,10 @@ def _give_back(shape: tuple[int, int, int, int], ws: _Workspace) -> None:
         kept = _free_workspaces.pop(shape, [])
         kept.append(ws)
         _free_workspaces[shape] = kept  # (re-inserted: the most recently used shape is last)
-        _kept_bytes += _workspace_bytes(ws)
+        _kept_bytes += ws.nbytes
         while _kept_bytes > KEPT_WORKSPACES_TOTAL and len(_free_workspaces) > 1:
             for old in _free_workspaces.pop(next(iter(_free_workspaces))):
-                _kept_bytes -= _workspace_bytes(old)
+                _kept_bytes -= old.nbytes
 
 
 @dataclass
@@ -388,7 +403,7 @@ class NativeSums:
     @classmethod
     def zeros(cls, P: int) -> NativeSums:
         """Empty sums of ``P`` points."""
-        return cls(_private(P, np.int64), _private((P, 3), np.float64), _private((P, 3), np.float64), _private((P, 3), np.float64), _private(P, np.int64))
+        return cls(*_private_arrays((P, np.int64), ((P, 3), np.float64), ((P, 3), np.float64), ((P, 3), np.float64), (P, np.int64)))
 
 
 def _with_pilot_rays(sums: NativeSums, pilot_traced: np.ndarray | None) -> NativeSums:
@@ -447,12 +462,13 @@ def run(
         raise ValueError(f"the native engine cannot run {type(sampler).__name__}; use engine='torch'")
     P = int(normals.shape[0])
     # The per-point arrays the loop reads and writes, in cache lines of their own (_private).
-    normals_np = _private_copy(normals, np.float64)
-    origins_np = _private_copy(origins, np.float32)
-    goal_np = _private_copy(goal, np.int64)
-    limit_np = _private_copy(limit, np.int64)
+    normals_np, origins_np, goal_np, limit_np, done, all_points = _private_arrays(
+        ((P, 3), np.float64), ((P, 3), np.float32), (P, np.int64), (P, np.int64), (P, np.int64), (P, np.int64)
+    )
+    for copy, t in ((normals_np, normals), (origins_np, origins), (goal_np, goal), (limit_np, limit)):
+        copy[...] = t.numpy()
+    all_points[:] = np.arange(P)
     sums = NativeSums.zeros(P)
-    done = _private(P, np.int64)
     if P == 0:
         return sums
 
@@ -523,7 +539,6 @@ def run(
     buffer_round = max(settled_round, pilot_k)
 
     ws_shape = (group, pixels, group * buffer_round, share)
-    all_points = _private_copy(torch.arange(P), np.int64)
     ids_np = all_points if ids is None else _private_copy(ids, np.int64)  # (read-only, both)
     if pilot_k:
         pilot_args = (pilot_k, pilot_keys, pilot_goal, pilot_done, scratch.count, scratch.shift, scratch.sum1, scratch.sum2, scratch.traced)
@@ -577,7 +592,7 @@ def run(
                 for key, seconds in zip(("draw", "trace", "update"), ws.seconds):
                     timings[key] = timings.get(key, 0.0) + float(seconds)
 
-    threads = max(1, int(threads or os.cpu_count() or 1))
+    threads = max(1, int(threads or CPUS))
     if int(caps.sum()) <= SERIAL_CANDIDATES:
         threads = 1  # (the same results: they do not depend on the threads)
     groups = -(-P // group)
