@@ -76,11 +76,12 @@ BASE_OF = {
 """Each adaptive sampler and its base (ratios at equal time and at equal traced rays)."""
 
 
-def ray_cost(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, base, rays: int = 256, threads: int = 2) -> float:
+def ray_cost(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, base, rays: int = 256, threads: int = 2) -> tuple[float, float]:
     """Seconds per traced ray of the native engine's own Embree OCCLUDED queries (packets of 8, as
-    a gather traces them) on the base sampler's rays, point by point, on ``threads`` threads."""
+    a gather traces them) on the base sampler's rays, point by point, on ``threads`` threads, and
+    the share of those rays that hit an occluder (what roulette could save at best)."""
     if scene is None:
-        return 0.0
+        return 0.0, 0.0
     P = len(pos)
     u = ta.RandomSequence(base.dims, 5).sample(torch.arange(P), torch.zeros(P, dtype=torch.int64), rays).reshape(-1, base.dims)
     n = nrm.to(torch.float64).repeat_interleave(rays, 0)
@@ -99,7 +100,8 @@ def ray_cost(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, base,
         for w in workers:
             w.join()
         best = min(best, time.perf_counter() - t)
-    return best / max(int(keep.sum()), 1)
+    occluded = float((embree.query(np.ascontiguousarray(o), np.ascontiguousarray(d)) == 0).mean()) if len(o) else 0.0
+    return best / max(int(keep.sum()), 1), occluded
 
 
 def rel_mse(est: torch.Tensor, ref: torch.Tensor, ref_var: torch.Tensor | None = None) -> torch.Tensor:
@@ -166,14 +168,14 @@ def run(args: argparse.Namespace) -> dict:
         # the engine's own Embree queries on the base's rays (2 threads, best of 3); the candidate
         # cost is the rest of a gather.
         aff = ta.AffinitySampler(ta.EnvironmentSampler(built.env), candidate_cost=args.candidate_cost)
-        c_ray = ray_cost(scene, pos, nrm, ta.EnvironmentSampler(built.env), threads=args.threads or os.cpu_count() or 1)
+        c_ray, occluded = ray_cost(scene, pos, nrm, ta.EnvironmentSampler(built.env), threads=args.threads or os.cpu_count() or 1)
         opts = dict(engine=args.engine, threads=args.threads)
         first = ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1, **opts).seconds  # warm-up (loads the engine)
         wet = min((ta.gather_irradiance(scene, pos, nrm, aff, 256, seed=1, **opts) for _ in range(3)), key=lambda r: r.seconds)
         c_cand = max(wet.seconds - float(wet.traced.sum()) * c_ray, 0.0) / float(wet.candidates.sum())
         table = {"triangles": scene.n_triangles if scene is not None else 0, "reference_sampler": ref_name,
                  "candidate_cost_over_ray": c_cand / c_ray if c_ray > 0 else float("inf"), "first_call_seconds": first,
-                 "ns_per_candidate": c_cand * 1e9, "ns_per_ray": c_ray * 1e9, "runs": {}}
+                 "ns_per_candidate": c_cand * 1e9, "ns_per_ray": c_ray * 1e9, "occluded_share": occluded, "runs": {}}
         for budget in args.budgets:
             row: dict = {}
             chosen = samplers(built.env, args.candidate_cost, args.product_fraction, args.share_size)
@@ -236,6 +238,9 @@ def print_scene(name: str, table: dict) -> None:
         f"{table['ns_per_ray']:.0f} ns a traced ray: ratio {table['candidate_cost_over_ray']:.2f}; "
         f"first call {table['first_call_seconds']:.3f} s; reference {table['reference_sampler']}; load {os.getloadavg()[0]:.2f})"
     )
+    occluded = table["occluded_share"]
+    print(f"   {occluded:.1%} of env's traced rays hit an occluder: rejecting every one of them (and no other) would trace "
+          f"{1 / max(1 - occluded, 1e-9):.2f}x fewer rays for the same estimates (compare the @traced column)")
     print(f"{'budget':>6} {'sampler':<21} {'relMSE':>9} {'time s':>7} {'traced':>7} {'cand':>6}  "
           f"{'/mis @time [95% CI]':<23} {'eff/base @time [95% CI]':<26} {'@traced [95% CI]':<24}")
     for budget, row in table["runs"].items():

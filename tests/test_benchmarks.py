@@ -48,6 +48,9 @@ def test_efficiency_benchmark_runs_and_triangles_change_no_answer(tmp_path, caps
     printed = capsys.readouterr().out
     assert "(108 triangles;" in printed and "(6912 triangles;" in printed
     assert (runs["plain"]["triangles"], runs["split"]["triangles"]) == (108, 6912)
+    # The same surfaces hide the same rays: most of the room's (its walls hold all but the window).
+    assert runs["plain"]["occluded_share"] == runs["split"]["occluded_share"] > 0.5
+    assert "of env's traced rays hit an occluder" in printed
     plain, split = runs["plain"]["runs"]["16"], runs["split"]["runs"]["16"]
     assert set(plain) == set(split) >= set(efficiency.BASE_OF) | set(efficiency.BASE_OF.values())
     for label, row in plain.items():
