@@ -126,7 +126,7 @@ class Moments:
 
     def mean_and_variance(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-point estimates (P, 3) and the estimated variance of each (``inf`` below 2 candidates)."""
-        # (In numpy: the same IEEE operations as torch's, at a fifth of their call overhead.)
+        # (numpy: the same IEEE operations as torch's, at a fifth of the call overhead)
         count = self.count.numpy()
         m = np.maximum(count, 1).astype(np.float64)[:, None]
         total = self.sum.numpy()

@@ -59,10 +59,10 @@ def offset_origins(positions: torch.Tensor, normals: torch.Tensor, epsilon: floa
     from .validation import check_ray_epsilon
 
     epsilon = check_ray_epsilon(epsilon, "ray epsilon")
-    # (In numpy: the same IEEE operations as the torch ones, at a fifth of their call overhead.)
+    # (numpy: the same IEEE operations as torch's, at a fifth of the call overhead)
     p = positions.detach().to(torch.float64).numpy()
     a = np.abs(p)
-    magnitude = np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2])[:, None].astype(np.float32)
+    magnitude = np.maximum(np.maximum(a[..., 0], a[..., 1]), a[..., 2])[..., None].astype(np.float32)
     ulp = (np.nextafter(magnitude, np.float32(math.inf)) - magnitude).astype(np.float64)
     offset = np.maximum(OFFSET_ULPS * ulp, epsilon)
     return torch.from_numpy((p + normals.detach().to(torch.float64).numpy() * offset).astype(np.float32))
