@@ -546,6 +546,7 @@ def run(
         pilot_args = (0, keys, goal_np, done, sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced)
 
     held: dict[int, _Workspace] = {}  # each worker thread's workspace, for all of its tasks
+    announce = [True]  # the compile message is checked at the gather's first call (one kind a gather)
     # A large map's samples of the map technique are drawn in batches (kernels.draw_batch).
     batched = base.sampler is not None and H * W >= K.BATCH_PIXELS
 
@@ -576,7 +577,9 @@ def run(
                 *pilot_args, ws.pilot_stats, ws.pilot_active,
                 emissive, face_radiance, scene_ptr, occluded8, intersect8, ws.hit, ws.rayhit, timed, clock, ws.timespec, ws.seconds,
             )
-            _announce_compilation(args)
+            if announce[0]:
+                announce[0] = False
+                _announce_compilation(args)
             code = K.run_groups(*args)
             if code == -1:
                 raise RuntimeError("internal error: an acceptance probability is not in (0, 1]; please report it")
