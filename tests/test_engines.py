@@ -180,6 +180,35 @@ def test_a_rule_changed_after_a_gather_is_the_rule_that_runs(room) -> None:
     assert_same(results[0], gather(ta.AffinitySampler(ta.EnvironmentSampler(room.env))))
 
 
+@pytest.mark.parametrize("engine", ["native", "torch"])
+def test_points_nothing_can_occlude_settle_before_their_first_round(room, monkeypatch, engine: str) -> None:
+    """With settling and without sharing, a point whose rays nothing can occlude never adapts:
+    flag every point of the room (falsely: walls occlude most rays) and the affinity sampler traces
+    exactly its base's rays; sharing and adapt="always" ignore the flag."""
+    from torch_affinity import torch_engine
+
+    scene, p, n, env = room.scene(), room.positions, room.normals, room.env
+
+    def gather(sampler) -> ta.GatherResult:
+        return ta.gather_irradiance(scene, p, n, sampler, 64, seed=4, engine=engine)
+
+    honest = {k: gather(s) for k, s in (("auto", ta.AffinitySampler(ta.EnvironmentSampler(env))),
+                                          ("group", ta.AffinitySampler(ta.EnvironmentSampler(env), share="group", share_size=8)),
+                                          ("always", ta.AffinitySampler(ta.EnvironmentSampler(env), adapt="always")))}
+    everything_free = lambda scene, origins, normals: torch.ones(origins.shape[0], dtype=torch.bool)  # noqa: E731
+    monkeypatch.setattr(native, "unoccludable", everything_free)
+    monkeypatch.setattr(torch_engine, "unoccludable", everything_free)
+    base = gather(ta.EnvironmentSampler(env))
+    flagged = gather(ta.AffinitySampler(ta.EnvironmentSampler(env)))
+    assert int(honest["auto"].traced.sum()) < 0.8 * int(base.traced.sum())  # (it adapts when honest)
+    assert torch.equal(flagged.traced, base.traced) and torch.equal(flagged.candidates, base.candidates)
+    torch.testing.assert_close(flagged.irradiance, base.irradiance, rtol=1e-12, atol=0)
+    for key, sampler in (("group", ta.AffinitySampler(ta.EnvironmentSampler(env), share="group", share_size=8)),
+                         ("always", ta.AffinitySampler(ta.EnvironmentSampler(env), adapt="always"))):
+        again = gather(sampler)
+        assert torch.equal(again.traced, honest[key].traced) and torch.equal(again.irradiance, honest[key].irradiance), key
+
+
 @pytest.mark.parametrize("threads,group", [(1, 1), (1, 7), (2, 3), (2, 128), (3, 1000)])
 def test_independent_of_threads_and_groups(room, threads: int, group: int) -> None:
     scene = room.scene()

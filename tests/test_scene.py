@@ -9,7 +9,7 @@ import pytest
 import torch
 import trimesh
 
-from torch_affinity.scene import _MIN_CHUNK, DEFAULT_RAY_EPSILON, Scene, offset_origins
+from torch_affinity.scene import _MIN_CHUNK, DEFAULT_RAY_EPSILON, Scene, offset_origins, unoccludable
 
 DOWN = (0.0, 0.0, -1.0)
 
@@ -383,3 +383,31 @@ def test_offset_shadow_edge_near_origin_with_large_ground() -> None:
     # Straight up under the blocker: occluded; sideways just above the ground (z = 1e-4,
     # below the blocker's bottom at 2e-3) and up from far away: free. Not hitting the ground.
     assert scene.occluded(o, d).tolist() == [1, 0, 0]
+
+
+# --------------------------------------------------------------------------------------------
+# unoccludable
+
+
+def test_unoccludable_points_are_those_with_the_scene_behind_them() -> None:
+    """A point is flagged when the whole scene lies behind the plane through its ray origin, and
+    then no ray into its hemisphere hits anything (checked with Embree on many directions)."""
+    ground = trimesh.creation.box(extents=(4.0, 4.0, 0.2))
+    ground.apply_translation((0.0, 0.0, -0.1))  # top face at z = 0
+    block = trimesh.creation.box(extents=(0.5, 0.5, 0.5))
+    block.apply_translation((1.0, 1.0, 0.25))  # top face at z = 0.5
+    scene = Scene.from_trimesh([ground, block])
+    p = torch.tensor([[1.0, 1.0, 0.5], [-1.0, -1.0, 0.0], [-1.0, -1.0, -0.2], [1.0, 1.0, 0.5], [1.0, 2.0, 0.0]], dtype=torch.float64)
+    n = torch.tensor([[0, 0, 1], [0, 0, 1], [0, 0, -1], [0.6, 0, 0.8], [0, 1, 0]], dtype=torch.float64)
+    o = offset_origins(p, n)
+    # On the block's top, up: free. On the ground, up: the block is above. Under the ground: free.
+    # On the block's top, tilted: the ground's far edge is above its plane. On the ground's edge facing out: free.
+    assert unoccludable(scene, o, n).tolist() == [True, False, True, False, True]
+    assert unoccludable(None, o, n).all()
+    # Every ray into a flagged point's hemisphere escapes.
+    g = torch.Generator().manual_seed(3)
+    d = torch.nn.functional.normalize(torch.randn(4096, 3, generator=g, dtype=torch.float64), dim=1)
+    for i in torch.nonzero(unoccludable(scene, o, n)).flatten().tolist():
+        up = d * torch.sign(d @ n[i]).clamp_min(0)[:, None]
+        up = up[(up @ n[i]) > 0]
+        assert not scene.occluded(o[i].expand(len(up), 3).contiguous(), up.to(torch.float32)).any(), i

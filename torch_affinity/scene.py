@@ -68,6 +68,28 @@ def offset_origins(positions: torch.Tensor, normals: torch.Tensor, epsilon: floa
     return torch.from_numpy((p + normals.detach().to(torch.float64).numpy() * offset).astype(np.float32))
 
 
+def unoccludable(scene: Scene | None, origins: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+    """Whether no triangle of ``scene`` can occlude a ray leaving each origin into the hemisphere
+    around its normal: the whole scene (its bounding box) lies on or behind the plane through the
+    origin normal to the normal, where a ray ``o + t d`` with ``d . n > 0``, ``t > 0`` never goes
+    (a point on the top of everything, under an open sky; every point without a scene).
+
+    Args:
+        scene: the occluders, or ``None``.
+        origins: (P, 3) ray origins (offset off their surfaces); normals: (P, 3) unit normals.
+
+    Returns:
+        (P,) bool. Conservative: a point it does not flag may still see no occluder.
+    """
+    P = origins.shape[0]
+    if scene is None:
+        return torch.ones(P, dtype=torch.bool)
+    n = normals.to(torch.float64).numpy()
+    reach = np.where(n > 0, scene.box[1], scene.box[0]) * n  # the box corner farthest along n
+    plane = origins.to(torch.float64).numpy() * n
+    return torch.from_numpy(reach[:, 0] + reach[:, 1] + reach[:, 2] <= plane[:, 0] + plane[:, 1] + plane[:, 2])
+
+
 def _some_area(vertices: np.ndarray, faces: np.ndarray, chunk: int = 4096) -> bool:
     """Whether some triangle of (V, 3) ``vertices`` and (F, 3) ``faces`` has a non-zero area
     (chunk by chunk: a mesh's first triangles nearly always answer it)."""
@@ -133,6 +155,7 @@ class Scene:
         if not _some_area(vertices, faces):
             raise ValueError("mesh is degenerate: every triangle has zero area")
         self.vertices, self.faces = vertices, faces
+        self.box = np.stack((vertices.min(0), vertices.max(0))).astype(np.float64)  # (2, 3) bounding box
         if mesh_ids is None:
             self.mesh_ids = np.zeros(len(faces), np.int64)
         else:

@@ -20,10 +20,10 @@ import torch
 
 from .envmap import luminance
 from .estimator import PROGRESS_CANDIDATES, GatherResult, Moments, dark_rays, progress_bar, shade, traced_directions, traced_origins, traced_rays
-from .samplers.affinity import SHARE_PILOT_SEED, AffinitySampler
+from .samplers.affinity import SHARE_PILOT_SEED, AffinitySampler, EfficiencyRule
 from .samplers.base import DirectionSampler, Feedback
 from .samplers.record import DirectionSample
-from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
+from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins, unoccludable
 from .sequences import make_sequence
 from .validation import MAX_ROUND, MEMORY_LIMIT
 
@@ -161,6 +161,7 @@ def gather_rounds(
     start_time = time.perf_counter()
     directions = make_sequence(sequence, sampler.dims, seed)
     origins = offset_origins(positions, normals, ray_epsilon)
+    free = unoccludable(scene, origins, normals)
     moments = Moments(P)
     traced = torch.zeros(P, dtype=torch.int64)
     j = torch.arange(K)
@@ -173,6 +174,8 @@ def gather_rounds(
                 rule.start(R)
                 if share:
                     rule.set_share_weights(share_weight[rows])
+                if isinstance(rule, EfficiencyRule):
+                    rule.settle_unoccludable(free[rows])
             pilot_traced = 0
             if rule is not None and share and rule.pilot:
                 pilot_traced = _pilot(scene, normals, origins, sampler, rows, ids, sequence, seed, rule.pilot)

@@ -34,7 +34,7 @@ from ..samplers.cosine import CosineSampler
 from ..samplers.environment import EnvironmentSampler
 from ..samplers.mixture import MixtureSampler
 from ..samplers.product import ProductSampler
-from ..scene import Scene
+from ..scene import Scene, unoccludable
 from ..sequences import ROULETTE_STREAM, HaltonSequence, stream_key
 from ..validation import MEMORY_LIMIT
 from . import embree as E
@@ -540,6 +540,10 @@ def run(
 
     ws_shape = (group, pixels, group * buffer_round, share)
     ids_np = all_points if ids is None else _private_copy(ids, np.int64)  # (read-only, both)
+    # Points whose rays nothing can occlude settle before their first round (EfficiencyRule.settle_unoccludable).
+    free = _private(P, np.bool_)
+    if rule.kind == K.EFFICIENT and rule.params[4] >= 0 and not share:
+        free[:] = unoccludable(scene, origins, normals).numpy()
     if pilot_k:
         pilot_args = (pilot_k, pilot_keys, pilot_goal, pilot_done, scratch.count, scratch.shift, scratch.sum1, scratch.sum2, scratch.traced)
     else:  # never read
@@ -566,7 +570,7 @@ def run(
                 return
             args = (
                 position, end, group, fresh, CALL_CANDIDATES, round_size, settled_round, all_points, ws.active, budget, goal_np, limit_np, done,
-                normals_np, origins_np, ids_np, seq_kind, keys, halton_table, base.kind, base.fraction,
+                normals_np, origins_np, ids_np, free, seq_kind, keys, halton_table, base.kind, base.fraction,
                 marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
                 *prod,
                 rule.kind, ws.current, ws.cells, ws.stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,

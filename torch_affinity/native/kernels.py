@@ -1390,7 +1390,7 @@ def now(clock, timespec):
 
 @_jit
 def run_groups(
-    begin, end, group, fresh, most, K, settled_K, all_points, active, budget, goal, limit, done, normals, origins, ids,
+    begin, end, group, fresh, most, K, settled_K, all_points, active, budget, goal, limit, done, normals, origins, ids, free,
     seq_kind, keys, halton_table, samp_kind, fraction,
     marginal, m_guide, conditional, c_guide, cos_edges, pixel_pdf, shape, R, rgb, col_cos, col_sin,
     point_bin, ps, cr_cdf, cr_guide, cc_cdf, cc_guide, fr_cdf, fr_guide, fc_cdf, fc_guide, row_start, col_start, bin_total, pixel_cell, pixel_ratio,
@@ -1408,6 +1408,9 @@ def run_groups(
 
     Args:
         begin, end: the points of this call (``all_points[begin:end]``); group: points a group;
+        free: (P,) bool points settled from the start (nothing can occlude their rays:
+            ``EfficiencyRule.settle_unoccludable``; all False but for the efficient rule that
+            settles, without sharing);
         fresh: whether the group at ``begin`` starts here (False: it is part-way, from an
             earlier call); most: candidates after which the call returns.
         K: candidates per slot a round; settled_K: candidates per slot a round once every
@@ -1438,12 +1441,15 @@ def run_groups(
         g1 = min(g0 + group, end)
         points = all_points[g0:g1]
         G = g1 - g0
+        first = fresh  # the group's first round (points settled from the start draw it in the rule's round size)
         if fresh:  # empty maps (an epoch bump per slot) and statistics
             for g in range(G):
                 current[g] += 1.0
                 active[g] = True
                 for c in range(STATS):
                     stats[g, c] = 0.0
+                if free[points[g]]:  # nothing can occlude its rays: settled from the start
+                    stats[g, SETTLED] = 1.0
             if gcells is not None:
                 for s in range(gcurrent.shape[0]):
                     gcurrent[s] += 1.0
@@ -1477,7 +1483,9 @@ def run_groups(
                     settled = False
                     break
             if settled:  # a = 1 from now on: the base's rounds and passes (the same rays and estimates)
-                kind, k = NO_RULE, settled_K
+                kind = NO_RULE
+                if not first:  # (a first round keeps its size: the sums are added in the same rounds)
+                    k = settled_K
         clocked = timed and not pilot
         t0 = now(clock, timespec) if clocked else 0.0
         n = draw_round(

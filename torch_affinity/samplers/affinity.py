@@ -279,6 +279,15 @@ class EfficiencyRule:
             self.lit_near = torch.zeros(groups * pps, dtype=torch.bool)  # cells within LIT_REACH of a group ray that returned light
             self.group_black = torch.zeros(groups * pps, dtype=torch.bool)  # cells where a ray of the group came back black
 
+    def settle_unoccludable(self, free: torch.Tensor) -> None:
+        """Settle, before their first round, the slots (n_slots,) bool whose rays nothing can
+        occlude (:func:`~torch_affinity.scene.unoccludable`), with ``adapt="auto"`` and without
+        sharing: none of their rays can come back dimmed, so their first check would settle them
+        and their acceptance is 1 until then (nothing learnt yet). The estimates are the same;
+        their rays just skip the map."""
+        if self.settle_after is not None and not self.share:
+            self.settled |= free
+
     def observe_pilot(self, slots: torch.Tensor, pixels: torch.Tensor, returned: torch.Tensor, predicted: torch.Tensor) -> None:
         """Add the visibility of pilot rays (a = 1) of points ``slots`` (N,) in cells ``pixels``
         (1, N) to their groups' maps: returned and predicted radiance (N, 3)."""
@@ -461,7 +470,10 @@ class AffinitySampler:
             or, from :data:`SAVINGS_CANDIDATES` candidates (and two rounds) on, when its roulette
             has rejected fewer than :data:`MIN_SAVINGS` of its candidates in expectation (``sum (1 - a) / n``):
             it keeps a = 1 for the rest of its candidates and pays no map cost, and a group of
-            points that have all settled runs in the base sampler's rounds. The decision depends
+            points that have all settled runs in the base sampler's rounds. Without sharing, a
+            point whose rays nothing can occlude (the whole scene behind the plane of its ray
+            origin: :func:`~torch_affinity.scene.unoccludable`) settles before its first round:
+            the same estimates, without the first round's map work. The decision depends
             on earlier rounds only, so the estimate stays unbiased. ``"always"``: every point
             adapts to the end (the ``"paper"`` rule always does).
         share: ``"none"`` (default): every point learns from its own rays; ``"group"``: points are
