@@ -515,6 +515,12 @@ def run(
     share_np = _private_copy(share_weight, np.float64) if share else np.zeros(1)
     # Rounds of a group whose points have all settled (the efficient rule): the base's.
     settled_round = max(round_size, free_round(group, most)) if rule.params[4] >= 0 else round_size
+    # Points whose rays nothing can occlude settle before their first round (EfficiencyRule.settle_unoccludable).
+    free = _private(P, np.bool_)
+    if rule.kind == K.EFFICIENT and rule.params[4] >= 0 and not share:
+        free[:] = unoccludable(scene, origins, normals).numpy()
+        if free.all():  # no map is ever used: the base's groups (in the same rounds: the same sums)
+            group = max(group, min(int(group_size), P, BUFFER_RAYS // settled_round))
     # A pilot (share="pilot"): every point's first pilot_k candidates of an independent stream,
     # traced before its group's rounds; they only fill the group's map (their sums are scratch).
     pilot_k = rule.pilot if share else 0
@@ -540,10 +546,6 @@ def run(
 
     ws_shape = (group, pixels, group * buffer_round, share)
     ids_np = all_points if ids is None else _private_copy(ids, np.int64)  # (read-only, both)
-    # Points whose rays nothing can occlude settle before their first round (EfficiencyRule.settle_unoccludable).
-    free = _private(P, np.bool_)
-    if rule.kind == K.EFFICIENT and rule.params[4] >= 0 and not share:
-        free[:] = unoccludable(scene, origins, normals).numpy()
     if pilot_k:
         pilot_args = (pilot_k, pilot_keys, pilot_goal, pilot_done, scratch.count, scratch.shift, scratch.sum1, scratch.sum2, scratch.traced)
     else:  # never read
