@@ -122,3 +122,35 @@ def test_native_scene_is_built_once() -> None:
     """The Scene keeps its native Embree scene for every later gather."""
     scene = SCENES["window_room"][0]()
     assert scene.native_embree() is scene.native_embree()
+
+
+@pytest.mark.parametrize("step", ["rtcNewDevice", "rtcNewScene", "rtcCommitScene"])
+def test_an_interrupted_build_leaves_nothing_to_report(monkeypatch, step: str) -> None:
+    """Ctrl-C may land anywhere in a native scene's build (a CLI run interrupted while it
+    loads a scene): the half-built object is released without an error of its own (it once
+    printed an AttributeError traceback from ``__del__`` at exit)."""
+    import gc
+    import sys
+
+    real = E.library()
+
+    class Interrupting:  # the real library, but Ctrl-C arrives during one call
+        def __getattr__(self, name):
+            function = getattr(real, name)
+            if name != step:
+                return function
+
+            def interrupted(*args):
+                function(*args) if step != "rtcNewDevice" else None
+                raise KeyboardInterrupt
+
+            return interrupted
+
+    unraisable = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    monkeypatch.setattr(E, "library", lambda: Interrupting())
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
+    with pytest.raises(KeyboardInterrupt):
+        E.EmbreeScene(vertices, np.array([[0, 1, 2]], np.int32))
+    gc.collect()
+    assert unraisable == []

@@ -132,12 +132,13 @@ class EmbreeScene:
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        # (Nothing to release yet: an error or a Ctrl-C anywhere below leaves __del__ a consistent object.)
+        self.scene, self._device, self._lib = 0, None, None
         lib = library()
         self._lib = lib
         self._device = lib.rtcNewDevice(None)
         if not self._device:
             raise RuntimeError("Embree could not create a device")
-        self.scene = 0
         scene = lib.rtcNewScene(self._device)
         self.scene = int(scene or 0)
         lib.rtcSetSceneFlags(scene, _RTC_SCENE_FLAG_ROBUST)
@@ -191,7 +192,7 @@ class EmbreeScene:
         lib = getattr(self, "_lib", None)
         if lib is None:
             return
-        if self.scene:
+        if getattr(self, "scene", 0):
             lib.rtcReleaseScene(self.scene)
         if getattr(self, "_device", None):
             lib.rtcReleaseDevice(self._device)
