@@ -195,7 +195,9 @@ def test_points_nothing_can_occlude_settle_before_their_first_round(room, monkey
     honest = {k: gather(s) for k, s in (("auto", ta.AffinitySampler(ta.EnvironmentSampler(env))),
                                           ("group", ta.AffinitySampler(ta.EnvironmentSampler(env), share="group", share_size=8)),
                                           ("always", ta.AffinitySampler(ta.EnvironmentSampler(env), adapt="always")))}
-    everything_free = lambda scene, origins, normals: torch.ones(origins.shape[0], dtype=torch.bool)  # noqa: E731
+    def everything_free(scene, origins: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+        return torch.ones(origins.shape[0], dtype=torch.bool)
+
     monkeypatch.setattr(native, "unoccludable", everything_free)
     monkeypatch.setattr(torch_engine, "unoccludable", everything_free)
     base = gather(ta.EnvironmentSampler(env))
