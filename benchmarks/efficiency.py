@@ -91,16 +91,21 @@ def ray_cost(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, base,
     d = rec.wi[keep].to(torch.float32).numpy()
     embree = scene.native_embree()
     parts = [(np.ascontiguousarray(a), np.ascontiguousarray(b)) for a, b in zip(np.array_split(o, threads), np.array_split(d, threads))]
+    hits: list = [None] * len(parts)  # each worker's answers (OCCLUDED: 0 where a ray hit)
+
+    def query(k: int) -> None:
+        hits[k] = embree.query(*parts[k])
+
     best = float("inf")
     for _ in range(3):
-        workers = [threading.Thread(target=embree.query, args=part) for part in parts]
+        workers = [threading.Thread(target=query, args=(k,)) for k in range(len(parts))]
         t = time.perf_counter()
         for w in workers:
             w.start()
         for w in workers:
             w.join()
         best = min(best, time.perf_counter() - t)
-    occluded = float((embree.query(np.ascontiguousarray(o), np.ascontiguousarray(d)) == 0).mean()) if len(o) else 0.0
+    occluded = float((np.concatenate(hits) == 0).mean()) if len(o) else 0.0
     return best / max(int(keep.sum()), 1), occluded
 
 

@@ -161,7 +161,8 @@ def gather_rounds(
     start_time = time.perf_counter()
     directions = make_sequence(sequence, sampler.dims, seed)
     origins = offset_origins(positions, normals, ray_epsilon)
-    free = unoccludable(scene, origins, normals)
+    settles_free = isinstance(rule, EfficiencyRule) and rule.settles_unoccludable
+    free = unoccludable(scene, origins, normals) if settles_free else None
     moments = Moments(P)
     traced = torch.zeros(P, dtype=torch.int64)
     j = torch.arange(K)
@@ -174,7 +175,7 @@ def gather_rounds(
                 rule.start(R)
                 if share:
                     rule.set_share_weights(share_weight[rows])
-                if isinstance(rule, EfficiencyRule):
+                if free is not None:
                     rule.settle_unoccludable(free[rows])
             pilot_traced = 0
             if rule is not None and share and rule.pilot:

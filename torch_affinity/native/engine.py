@@ -462,8 +462,8 @@ def run(
         raise ValueError(f"the native engine cannot run {type(sampler).__name__}; use engine='torch'")
     P = int(normals.shape[0])
     # The per-point arrays the loop reads and writes, in cache lines of their own (_private).
-    normals_np, origins_np, goal_np, limit_np, done, all_points = _private_arrays(
-        ((P, 3), np.float64), ((P, 3), np.float32), (P, np.int64), (P, np.int64), (P, np.int64), (P, np.int64)
+    normals_np, origins_np, goal_np, limit_np, done, all_points, free = _private_arrays(
+        ((P, 3), np.float64), ((P, 3), np.float32), (P, np.int64), (P, np.int64), (P, np.int64), (P, np.int64), (P, np.bool_)
     )
     for copy, t in ((normals_np, normals), (origins_np, origins), (goal_np, goal), (limit_np, limit)):
         copy[...] = t.numpy()
@@ -516,8 +516,7 @@ def run(
     # Rounds of a group whose points have all settled (the efficient rule): the base's.
     settled_round = max(round_size, free_round(group, most)) if rule.params[4] >= 0 else round_size
     # Points whose rays nothing can occlude settle before their first round (EfficiencyRule.settle_unoccludable).
-    free = _private(P, np.bool_)
-    if rule.kind == K.EFFICIENT and rule.params[4] >= 0 and not share:
+    if isinstance(sampler, AffinitySampler) and isinstance(sampler.rule, EfficiencyRule) and sampler.rule.settles_unoccludable:
         free[:] = unoccludable(scene, origins, normals).numpy()
         if free.all():  # no map is ever used: the base's groups (in the same rounds: the same sums)
             group = max(group, min(int(group_size), P, BUFFER_RAYS // settled_round))

@@ -279,14 +279,20 @@ class EfficiencyRule:
             self.lit_near = torch.zeros(groups * pps, dtype=torch.bool)  # cells within LIT_REACH of a group ray that returned light
             self.group_black = torch.zeros(groups * pps, dtype=torch.bool)  # cells where a ray of the group came back black
 
+    @property
+    def settles_unoccludable(self) -> bool:
+        """Whether points whose rays nothing can occlude settle before their first round
+        (:meth:`settle_unoccludable`): with ``adapt="auto"`` and without sharing (with sharing a
+        point's rays also teach its group)."""
+        return self.settle_after is not None and not self.share
+
     def settle_unoccludable(self, free: torch.Tensor) -> None:
         """Settle, before their first round, the slots (n_slots,) bool whose rays nothing can
-        occlude (:func:`~torch_affinity.scene.unoccludable`), with ``adapt="auto"`` and without
-        sharing: none of their rays can come back dimmed, so their first check would settle them
-        and their acceptance is 1 until then (nothing learnt yet). The estimates are the same;
-        their rays just skip the map."""
-        if self.settle_after is not None and not self.share:
-            self.settled |= free
+        occlude (:func:`~torch_affinity.scene.unoccludable`; only where
+        :attr:`settles_unoccludable`): none of their rays can come back dimmed, so their first
+        check would settle them and their acceptance is 1 until then (nothing learnt yet). The
+        estimates are the same; their rays just skip the map."""
+        self.settled |= free
 
     def observe_pilot(self, slots: torch.Tensor, pixels: torch.Tensor, returned: torch.Tensor, predicted: torch.Tensor) -> None:
         """Add the visibility of pilot rays (a = 1) of points ``slots`` (N,) in cells ``pixels``
