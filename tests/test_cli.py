@@ -165,6 +165,14 @@ def subprocess_runs(example: Path, tmp_path_factory) -> dict:
         "help": start_module("--help", cwd=root),
         "gather help": start_module("gather", "--help", cwd=root),
         "gather": start_module(*gather_args(example, root / "o.npz", sampler="mis-power", rays=16), cwd=root),
+        # The console script's entry point, with an exit handler of the caller's and a failing command.
+        "exit": subprocess.Popen(
+            [sys.executable, "-c", "import atexit, sys; atexit.register(print, 'exit handler ran'); "
+             "sys.argv = ['torch-affinity', 'gather', '--env', 'missing.exr', '--points', 'p.npz', '--sampler', 'env', '--rays', '4', '--out', 'o.npz']; "
+             "from torch_affinity.cli import run; run()"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=root,
+            env={**{k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}, "PYTHONPATH": str(REPO)},
+        ),
     }
     runs = {name: finish(p) for name, p in procs.items()}
     runs["root"] = root
@@ -183,6 +191,15 @@ def test_subprocess_end_to_end(subprocess_runs: dict, example: Path, tmp_path: P
     again = tmp_path / "in-process.npz"
     assert main(gather_args(example, again, sampler="mis-power", rays=16)) == 0
     np.testing.assert_array_equal(load(again)["irradiance"], result["irradiance"])
+
+
+def test_the_command_ends_with_its_status_after_the_exit_handlers(subprocess_runs: dict) -> None:
+    # The process skips the interpreter's teardown, not the exit handlers or buffered output
+    # (stdout is a pipe here, block-buffered).
+    r = subprocess_runs["exit"]
+    assert r.returncode == 1, r.stderr
+    assert r.stdout == "exit handler ran\n"
+    assert r.stderr.startswith("error: ") and "missing.exr" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_subprocess_help(subprocess_runs: dict) -> None:

@@ -9,6 +9,7 @@ files are kept. Exit status: 0 ok, 1 bad input, 2 bad usage, 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import os
 import secrets
@@ -476,3 +477,21 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, OSError, RuntimeError, MemoryError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+
+
+def run() -> None:
+    """The ``torch-affinity`` command and ``python -m torch_affinity``: :func:`main`, then the
+    end of the process.
+
+    A finished command has written and closed every file, so the process skips the interpreter's
+    own teardown (freeing its modules: about 0.6 s with torch's, a fifth of a small gather's
+    whole call): the exit handlers still run (``atexit``), the standard streams are flushed, and
+    the process ends with :func:`main`'s status. A command that raises (``--help``, bad usage)
+    exits the usual way.
+    """
+    status = main()
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed pipe or stream: nothing more to say
+            stream.flush()
+    os._exit(status)
