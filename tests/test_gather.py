@@ -227,6 +227,20 @@ def test_bad_points_are_named(positions, normals, message) -> None:
         ta.gather_irradiance(None, positions, normals, ta.CosineSampler(env), 4)
 
 
+def test_normals_of_any_length_are_their_directions() -> None:
+    # A normal's squared length may overflow (1e155) or underflow (1e-160): it is still a
+    # direction, and the gather is the one of the same directions at unit length, to the bit.
+    env = ta.EnvironmentMap(hot_pixel_map(8, 2, 4, 10.0) + 0.5)
+    unit = torch.tensor([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [1.0, 1.0, 1.0], [0.0, -1.0, 0.0]], dtype=torch.float64)
+    scaled = unit * torch.tensor([[1e155], [1e-160], [1e-100], [1e300]], dtype=torch.float64)
+    pos = torch.zeros(4, 3, dtype=torch.float64)
+    for sampler in (ta.EnvironmentSampler(env), ta.AffinitySampler(ta.MixtureSampler(ta.EnvironmentSampler(env), ta.CosineSampler(env), 0.5))):
+        a = ta.gather_irradiance(None, pos, unit, sampler, 64, seed=2)
+        b = ta.gather_irradiance(None, pos, scaled, sampler, 64, seed=2)
+        assert torch.equal(a.irradiance, b.irradiance) and torch.equal(a.traced, b.traced)
+        assert bool((b.irradiance[:, 0] > 0).all())
+
+
 def test_tiling_does_not_change_results() -> None:
     env = ta.EnvironmentMap(hot_pixel_map(8, 2, 4, 10.0) + 0.5)
     pos, nrm = up_points(37)

@@ -221,7 +221,8 @@ def check_points(positions: object, normals: object) -> tuple[torch.Tensor, torc
 
     Raises:
         ValueError: wrong shapes or dtypes, non-finite values, a coordinate beyond
-            :data:`MAX_COORDINATE`, or a (near) zero-length normal, naming the first bad point.
+            :data:`MAX_COORDINATE`, or a zero normal, naming the first bad point. (A normal of
+            any other length is a direction: one of 1e-200 or 1e200 is normalised exactly.)
     """
     positions, normals = check_tensor("positions", positions), check_tensor("normals", normals)
     for name, t in (("positions", positions), ("normals", normals)):
@@ -245,10 +246,15 @@ def check_points(positions: object, normals: object) -> tuple[torch.Tensor, torc
             "overflow Embree's float32 intersection tests and make the ray-origin offset meaningless; move the scene nearer the origin"
         )
     length = normals.norm(dim=1)
-    bad = length.numpy() < 1e-12
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise ValueError(f"normals[{i}] has zero length: {normals[i].tolist()}")
+    odd = ~((length >= 1e-150) & (length <= 1e150))  # its square under- or overflowed (or it is zero)
+    if odd.any():  # such a normal's direction, from the vector scaled by its largest component first
+        largest = normals[odd].abs().amax(1)
+        if not bool(largest.all()):
+            i = int(torch.nonzero(odd)[int(torch.nonzero(largest == 0)[0])])
+            raise ValueError(f"normals[{i}] has zero length: {normals[i].tolist()}")
+        normals = normals.clone()
+        normals[odd] /= largest[:, None]
+        length[odd] = normals[odd].norm(dim=1)
     return positions, normals / length[:, None]
 
 
