@@ -115,6 +115,19 @@ def test_emitting_occluders_and_rotated_maps_agree() -> None:
         )
 
 
+def test_a_pilot_that_sees_an_emitting_mesh_agrees() -> None:
+    """The pilot's rays that hit the lamp of the two-window room: their visibility is what came
+    back against what the map predicted, in both engines (the reference once overwrote the
+    prediction with the lamp's radiance, so those rays read as fully visible)."""
+    built = scenes.two_window_room(points_per_side=12)
+    scene = built.scene()
+    env_s, cos_s = ta.EnvironmentSampler(built.env), ta.CosineSampler(built.env)
+    for base in (ta.MixtureSampler(env_s, cos_s, 0.5), cos_s):
+        runs = [ta.gather_irradiance(scene, built.positions, built.normals, ta.AffinitySampler(base, share="pilot"), 48, seed=9, engine=engine)
+                for engine in ("native", "torch")]
+        assert_same(*runs)
+
+
 @pytest.mark.parametrize("sequence", ["halton", "random"])
 def test_samples_drawn_in_batches_agree(room, shadow, monkeypatch, sequence: str) -> None:
     """Every map drawn in batches (``kernels.draw_batch``, a large map's path): the same

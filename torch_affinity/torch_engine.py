@@ -86,7 +86,7 @@ def _pilot(
     slots = torch.arange(R).repeat_interleave(count)
     weight = torch.where(rec.weight > 0, rec.weight, 0.0)
     idx, counts = traced_rays(weight, R, dark_rays(scene, rec.Le))
-    L, w = shade(scene, idx, traced_origins(origins[rows], counts), traced_directions(rec.wi, idx), rec.Le, weight)
+    L, w = shade(scene, idx, traced_origins(origins[rows], counts), traced_directions(rec.wi, idx), rec.Le.clone(), weight)  # (rec.Le stays the prediction)
     kept = DirectionSample(rec.wi[idx], rec.pdf[idx], rec.weight[idx], rec.Le[idx], None if rec.pixel is None else rec.pixel[idx])
     pixels = sampler.rule.pixels(slots[idx], kept)
     sampler.rule.observe_pilot(slots[idx], pixels, L[idx] * (w[idx] > 0)[:, None], rec.Le[idx])
