@@ -67,6 +67,18 @@ def test_numpy_input_validated() -> None:
         EnvironmentMap(rgb)
 
 
+def test_the_map_keeps_a_copy_of_its_own() -> None:
+    # A float32 array or tensor (which the map could have used as it is) and the rotation,
+    # changed after the map was built: the map, checked when built, stays as it was.
+    for rgb in (torch.ones(H, W, 3), np.ones((H, W, 3), np.float32)):
+        R = rotation_to_world("y", 30.0)
+        env = EnvironmentMap(rgb, R)
+        rgb[...] = float("nan")
+        R[...] = 0.0
+        assert bool((env.radiance == 1).all())
+        torch.testing.assert_close(env.to_world, rotation_to_world("y", 30.0))
+
+
 @pytest.mark.parametrize(("first", "later"), [(float("inf"), float("nan")), (-1.0, float("inf")), (-1.0, float("nan"))])
 def test_bad_radiance_mixed_kinds_names_first_pixel(first: float, later: float) -> None:
     rgb = torch.ones(H, W, 3)

@@ -11,6 +11,7 @@ import trimesh
 
 import torch_affinity as ta
 from conftest import half_plane_occluder, pixel_cosine_integral, up_points
+from torch_affinity import validation
 from torch_affinity.scenes import ground_plane, hot_pixel_map
 from torch_affinity.testing import assert_unbiased, detectable_relative_bias
 
@@ -239,6 +240,18 @@ def test_normals_of_any_length_are_their_directions() -> None:
         b = ta.gather_irradiance(None, pos, scaled, sampler, 64, seed=2)
         assert torch.equal(a.irradiance, b.irradiance) and torch.equal(a.traced, b.traced)
         assert bool((b.irradiance[:, 0] > 0).all())
+
+
+@pytest.mark.parametrize("engine", ["native", "torch"])
+def test_the_default_candidate_cap_is_at_most_the_largest_budget(monkeypatch, engine: str) -> None:
+    # Light only below the horizon: a traced budget is never met, and the gather stops at its cap,
+    # 64 x rays but no more than MAX_RAYS (as a cap given must be), not after hours.
+    monkeypatch.setattr(validation, "MAX_RAYS", 4096)
+    rgb = torch.zeros(8, 16, 3)
+    rgb[6:] = 1.0
+    r = ta.gather_irradiance(None, torch.zeros(2, 3), torch.tensor([[0.0, 0, 1], [0, 0, 1]]), ta.EnvironmentSampler(ta.EnvironmentMap(rgb)), 1024,
+                             budget="traced", engine=engine)
+    assert r.candidates.tolist() == [4096, 4096] and r.traced.tolist() == [0, 0]
 
 
 def test_tiling_does_not_change_results() -> None:

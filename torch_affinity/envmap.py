@@ -107,10 +107,11 @@ class EnvironmentMap:
         if not radiance.is_floating_point():
             raise ValueError(f"environment map must hold floats, got {radiance.dtype}")
         check_radiance(radiance)
-        self.radiance = radiance.to(torch.float32).contiguous()
+        # A copy of its own: a caller's later change to its array cannot bypass the checks.
+        self.radiance = radiance.detach().to(torch.float32, memory_format=torch.contiguous_format, copy=True)
         check_radiance(self.radiance, "environment map (as float32)")  # values beyond float32 become Inf
         self.height, self.width = int(radiance.shape[0]), int(radiance.shape[1])
-        R = torch.eye(3, dtype=torch.float64) if to_world is None else torch.as_tensor(to_world, dtype=torch.float64)
+        R = torch.eye(3, dtype=torch.float64) if to_world is None else torch.as_tensor(to_world, dtype=torch.float64).clone()
         if R.shape != (3, 3) or not torch.allclose(R @ R.T, torch.eye(3, dtype=torch.float64), atol=1e-6) or float(torch.det(R)) < 0:
             raise ValueError("to_world must be a (3, 3) proper rotation matrix")
         self.to_world = R

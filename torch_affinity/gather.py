@@ -25,6 +25,7 @@ from .spatial import share_weights, spatial_order
 from .torch_engine import gather_rounds, gather_tiles
 from .validation import (
     MAX_RAYS,
+    candidate_caps,
     check_choice,
     check_int,
     check_max_candidates,
@@ -125,7 +126,7 @@ def gather_irradiance(
         rays: the budget per point (see above).
         budget: ``"candidates"``, ``"traced"`` or ``"predicted"``.
         max_candidates: candidate cap per point for ``"traced"`` and ``"predicted"`` (default
-            ``64 * rays``).
+            ``64 * rays``, at most ``MAX_RAYS``, as a cap given).
         seed: seed of every random number used.
         sequence: ``"halton"`` (indexed by each point's own candidate counter, shifted per point)
             or ``"random"`` (hashed); results are pure functions of (seed, point, counter).
@@ -155,7 +156,7 @@ def gather_irradiance(
     )
     P = positions.shape[0]
     goal = torch.as_tensor(rays, dtype=torch.int64).expand(P).clone() if P else torch.zeros(0, dtype=torch.int64)
-    cap = torch.full((P,), max_candidates, dtype=torch.int64) if max_candidates else 64 * goal
+    cap = candidate_caps(goal, max_candidates)
     base = sampler.base if isinstance(sampler, AffinitySampler) else sampler
     if budget != "candidates" and getattr(base, "total", None) == 0.0:  # nothing to draw: E = 0 exactly
         zeros = torch.zeros(P, 3, dtype=torch.float64)

@@ -25,7 +25,7 @@ from .samplers.base import DirectionSampler, Feedback
 from .samplers.record import DirectionSample
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins, unoccludable
 from .sequences import make_sequence
-from .validation import MAX_ROUND, MEMORY_LIMIT
+from .validation import MAX_ROUND, MEMORY_LIMIT, candidate_caps
 
 
 def gather_tiles(
@@ -121,7 +121,8 @@ def gather_rounds(
             ``"traced"``: the traced rays per point to reach.
         budget: ``"candidates"`` (exactly unbiased) or ``"traced"`` (ratio estimator, O(1/N)
             bias); see :func:`~torch_affinity.gather_irradiance`.
-        max_candidates: cap on candidates per point for ``"traced"`` (default ``64 * rays``).
+        max_candidates: cap on candidates per point for ``"traced"`` (default ``64 * rays``, at
+            most ``MAX_RAYS``).
         seed, sequence, ray_epsilon: as in :func:`~torch_affinity.gather_irradiance`.
         tile_points: points whose maps are held at once (default: about 2^16 candidates a round,
             and at most :data:`~torch_affinity.validation.MEMORY_LIMIT` bytes of maps).
@@ -141,7 +142,7 @@ def gather_rounds(
     target = torch.as_tensor(rays, dtype=torch.int64).expand(P).clone() if P else torch.zeros(0, dtype=torch.int64)
     adaptive = isinstance(sampler, AffinitySampler)
     rule = sampler.rule if adaptive else None
-    cap = torch.full((P,), max_candidates or 0, dtype=torch.int64) if max_candidates else 64 * target
+    cap = candidate_caps(target, max_candidates)
     most = (int(target.max()) if budget == "candidates" else int(cap.max())) if P else 1  # candidates any point may draw
     # The round: never more than any point can draw (a larger one only draws uncounted candidates),
     # and at most MAX_ROUND (rounds of a base sampler, a = 1, may be cut freely: same result).

@@ -189,6 +189,14 @@ def check_max_candidates(value: object, name: str = "max_candidates") -> int | N
     return None if value is None else check_int(name, value, 1, MAX_RAYS)
 
 
+def candidate_caps(goal: torch.Tensor, max_candidates: int | None) -> torch.Tensor:
+    """(P,) int64 candidate caps of a traced budget: ``max_candidates`` (checked), or by default
+    ``64 * goal`` (``goal``: (P,) int64), at most :data:`MAX_RAYS` like a cap given."""
+    if max_candidates:
+        return torch.full(goal.shape, max_candidates, dtype=torch.int64)
+    return (64 * goal).clamp_max(MAX_RAYS)
+
+
 # --------------------------------------------------------------------------------------------
 # Tensors and points
 
