@@ -32,6 +32,7 @@ import numpy as np
 import pytest
 import torch
 
+import torch_affinity as ta
 from torch_affinity import (
     CosineSampler,
     EnvironmentMap,
@@ -911,3 +912,16 @@ def test_bug_float64_map_overflowing_float32() -> None:
     s = sampler.sample(random_u(64, 1), expand(ZUP, 64))
     assert math.isfinite(sampler.total)
     assert bool(torch.isfinite(s.pdf).all()) and bool(torch.isfinite(sampler.pdf(s.wi)).all())
+
+
+def test_a_mixture_refuses_techniques_it_cannot_combine() -> None:
+    one, three = ta.EnvironmentMap.constant(1.0, 8), ta.EnvironmentMap.constant(3.0, 8)
+    for mixture in (lambda a, b: ta.MixtureSampler(a, b, 0.5), ta.PowerMISSampler):
+        with pytest.raises(ValueError, match="different environment maps"):
+            mixture(ta.EnvironmentSampler(one), ta.CosineSampler(three))
+        with pytest.raises(ValueError, match="second technique must be a sampler"):
+            mixture(ta.EnvironmentSampler(one), None)
+        with pytest.raises(ValueError, match="first technique must draw one ray"):
+            mixture(ta.PowerMISSampler(ta.EnvironmentSampler(one), ta.CosineSampler(one)), ta.CosineSampler(one))
+        # Two maps of the same light are the same map.
+        mixture(ta.EnvironmentSampler(one), ta.CosineSampler(ta.EnvironmentMap.constant(1.0, 8)))

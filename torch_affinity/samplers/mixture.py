@@ -7,6 +7,27 @@ import torch
 from .record import DirectionSample, cosine_weight
 
 
+def check_techniques(a: object, b: object, mixture: str) -> None:
+    """Refuse techniques a mixture cannot combine: anything but a one-ray, two-number base
+    sampler (``sample``/``pdf``; a power-heuristic pair draws two rays a candidate), and two
+    techniques built on different environment maps (each weight would divide one map's light by
+    the other's pdf: an estimate of neither).
+
+    Raises:
+        ValueError: naming the technique and the problem.
+    """
+    for name, t in (("first", a), ("second", b)):
+        if not (callable(getattr(t, "sample", None)) and callable(getattr(t, "pdf", None))):
+            raise ValueError(f"{mixture}'s {name} technique must be a sampler (with sample and pdf), got {type(t).__name__}")
+        if getattr(t, "rays_per_candidate", 1) != 1 or getattr(t, "dims", 2) != 2:
+            raise ValueError(f"{mixture}'s {name} technique must draw one ray from two numbers, not {type(t).__name__}")
+    ea, eb = getattr(a, "env", None), getattr(b, "env", None)
+    if ea is not None and eb is not None and ea is not eb:
+        same = ea.radiance.shape == eb.radiance.shape and torch.equal(ea.radiance, eb.radiance) and torch.equal(ea.to_world, eb.to_world)
+        if not same:
+            raise ValueError(f"{mixture}'s techniques are built on different environment maps: build both on the same EnvironmentMap")
+
+
 def _split(u0: torch.Tensor, fraction: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Choose technique A where ``u0 < fraction`` and rescale ``u0`` to [0, 1) in both branches."""
     pick_a = u0 < fraction
@@ -36,6 +57,7 @@ class MixtureSampler:
         from ..validation import check_float
 
         fraction = check_float("mixing fraction", fraction, 0.0, 1.0)
+        check_techniques(a, b, "MixtureSampler")
         if getattr(a, "total", 1.0) == 0.0:
             fraction = 0.0
         if getattr(b, "total", 1.0) == 0.0:
@@ -85,6 +107,7 @@ class PowerMISSampler:
     rays_per_candidate = 2
 
     def __init__(self, a, b) -> None:
+        check_techniques(a, b, "PowerMISSampler")
         self.a, self.b = a, b
 
     def sample(self, u: torch.Tensor, n: torch.Tensor) -> DirectionSample:
