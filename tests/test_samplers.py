@@ -703,12 +703,26 @@ def test_sequence_deterministic_per_seed_and_differs_across_seeds(kind: str) -> 
     points, start = torch.arange(20), torch.arange(20) * 3
     a = cls(2, seed=1).sample(points, start, 256)
     b = cls(2, seed=1).sample(points, start, 256)
-    c = cls(2, seed=2).sample(points, start, 256)
     assert torch.equal(a, b)
-    assert float((a == c).double().mean()) < 1e-3
-    # And no strong correlation between the streams of two seeds.
-    r = torch.corrcoef(torch.stack([a.flatten(), c.flatten()]))[0, 1]
-    assert abs(float(r)) < 5 / math.sqrt(a.numel())
+    # Seeds that differ in any bit (also above the 32nd: 1 + 2^32, 1 + 2^62) differ; random
+    # streams of two seeds show no strong correlation (Halton's of one point are the same points
+    # shifted: correlated through 2 x 20 shifts, so the bound for independent numbers is kept to
+    # the pair it was set for).
+    for other in (2, 1 + 2**32, 1 + 2**62, 2**63 - 1):
+        c = cls(2, seed=other).sample(points, start, 256)
+        assert float((a == c).double().mean()) < 1e-3
+        if kind == "random" or other == 2:
+            r = torch.corrcoef(torch.stack([a.flatten(), c.flatten()]))[0, 1]
+            assert abs(float(r)) < 5 / math.sqrt(a.numel())
+
+
+def test_seeds_below_2_to_the_32_keep_their_streams() -> None:
+    # The keys of this release's seeds below 2^32 are those of the releases before it.
+    from torch_affinity.sequences import hash32, stream_key
+
+    for seed in (0, 1, 12345, 2**32 - 1):
+        for stream, dim in ((0, 0), (1, 1), (9, 0)):
+            assert stream_key(seed, stream, dim) == hash32((seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D) & 0xFFFFFFFF)
 
 
 @pytest.mark.parametrize("kind", list(SEQUENCES))

@@ -44,8 +44,14 @@ def _hash_to_unit(point_hash: torch.Tensor, counter: torch.Tensor) -> torch.Tens
 
 def stream_key(seed: int, stream: int, dim: int) -> int:
     """The 32-bit key of one (seed, stream, dimension): point ``p``'s numbers there hash ``p ^ key``
-    (:func:`hash32` of one value, in Python integers)."""
-    return hash32((seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D) & _MASK32)
+    (:func:`hash32` of one value, in Python integers). The seed's bits above 32 (it is any
+    integer in [0, 2^63)) add a hash of their own: seeds below 2^32 keep their keys, and seeds
+    that differ only there (``s`` and ``s + 2^32``) get different streams."""
+    x = seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D
+    high = seed >> 32
+    if high:
+        x += hash32((high * 0x27D4EB2F) & _MASK32)  # (a bijection of the 31 high bits)
+    return hash32(x & _MASK32)
 
 
 def hash_uniform(seed: int, stream: int, point: torch.Tensor, counter: torch.Tensor, dim: int) -> torch.Tensor:
