@@ -90,3 +90,7 @@ def test_efficiency_benchmark_measures_your_own_files(tmp_path, capsys) -> None:
 
     with pytest.raises(FileNotFoundError, match="environment map not found: .*nothing.exr"):
         from_files(str(tmp_path / "nothing.exr"), files[3])
+    # A mesh file without triangles is an error naming it, as in gather (not an open sky).
+    (tmp_path / "lines.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nl 1 2\n")
+    with pytest.raises(ValueError, match="lines.obj: mesh is empty"):
+        from_files(files[1], files[3], str(tmp_path / "lines.obj"))

@@ -271,6 +271,14 @@ def bad_input(name: str, inputs: Path, example: Path) -> tuple[dict, list[str]]:
         write_points(inputs / "full.npz", pos, nrm)
         (inputs / "p.npz").write_bytes((inputs / "full.npz").read_bytes()[:100])
         return {"points": inputs / "p.npz"}, ["p.npz"]
+    if name == "empty mesh name":
+        return {"mesh": ""}, ["mesh file not found", "''"]
+    if name == "points corrupt compressed npz":
+        np.savez_compressed(inputs / "full.npz", positions=pos, normals=nrm)
+        data = bytearray((inputs / "full.npz").read_bytes())
+        data[60:90] = bytes(30)  # inside the first member's deflated data
+        (inputs / "p.npz").write_bytes(bytes(data))
+        return {"points": inputs / "p.npz"}, ["p.npz", "not a readable .npz"]
     if name == "env NaN pixel":
         rgb = np.ones((8, 16, 3), np.float32)
         rgb[4, 7, 1] = np.nan
@@ -311,6 +319,8 @@ BAD_INPUTS = [
     "length mismatch",
     "points not npz",
     "points truncated npz",
+    "points corrupt compressed npz",
+    "empty mesh name",
     "env NaN pixel",
     "env negative pixel",
     "env not exr",

@@ -251,7 +251,7 @@ def _run_gather(args: argparse.Namespace) -> int:
     _check_gather_options(args)
     env = _load_env("--env", args.env, args.env_up, args.env_rotate)
     positions, normals = load_points(args.points)
-    scene = Scene.from_file(args.mesh, threads=args.threads) if args.mesh else None
+    scene = Scene.from_file(args.mesh, threads=args.threads) if args.mesh is not None else None  # (an empty name is a missing file)
     fraction = 0.5 if args.mis_fraction is None else args.mis_fraction
     if args.sampler == "affinity":
         options = {"rule": args.rule, "resolution": args.resolution, "levels": args.levels, "tol": args.tol, "prior": args.prior,

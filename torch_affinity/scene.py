@@ -111,7 +111,7 @@ def load_meshes(path: str | os.PathLike) -> list[trimesh.Trimesh]:
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"mesh file not found: {path}")
+        raise FileNotFoundError(f"mesh file not found: {path or repr(path)}")
     suffix = os.path.splitext(path)[1].lower()
     if suffix not in MESH_FORMATS:
         raise ValueError(f"{path}: unsupported mesh format {suffix or '(no extension)'!r}: expected one of {', '.join(MESH_FORMATS)}")

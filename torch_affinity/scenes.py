@@ -171,7 +171,13 @@ def from_files(env: str, points: str, mesh: str | None = None, up: str = "z", ro
     """
     environment = EnvironmentMap.from_exr(env, up, rotate_deg)  # (first: a missing map is the first error)
     positions, normals = load_points(points)
-    meshes = load_meshes(mesh) if mesh is not None else []
+    meshes = []
+    if mesh is not None:  # checked as gather checks it: a file without triangles is an error, not open sky
+        meshes = load_meshes(mesh)
+        try:
+            Scene.from_trimesh(meshes, threads=1)
+        except ValueError as err:
+            raise ValueError(f"{mesh}: {err}") from None
     name = os.path.splitext(os.path.basename(points))[0]
     return BuiltinScene(name, meshes, environment, positions, normals)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import zipfile
+import zlib
 
 import numpy as np
 import torch
@@ -49,12 +50,14 @@ def load_points(path: str | os.PathLike) -> tuple[torch.Tensor, torch.Tensor]:
             if missing:
                 raise ValueError(f"{path} lacks array(s) {', '.join(missing)} (has: {', '.join(data.files) or 'none'})")
             positions, normals = data["positions"], data["normals"]
-    except (zipfile.BadZipFile, OSError, EOFError) as err:
+    except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as err:
         raise ValueError(f"{path} is not a readable .npz file: {err}") from None
     except ValueError as err:
         if "pickle" in str(err):
             raise ValueError(f"{path}: an array holds pickled (object) data; positions and normals must be float arrays") from None
-        raise
+        if str(err).startswith(str(path)):
+            raise
+        raise ValueError(f"{path} is not a readable .npz file: {err}") from None  # a bad .npy header or member
     try:
         return check_points(positions, normals)
     except (ValueError, TypeError) as err:
