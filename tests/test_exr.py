@@ -235,3 +235,29 @@ def test_read_rgb_without_colour_channels_names_found(tmp_path):
     write_exr(path, {"Z": np.zeros((H, W)), "R": np.zeros((H, W))})
     with pytest.raises(ValueError, match=r"\['R', 'Z'\]"):
         read_rgb_exr(path)
+
+
+def test_read_rgb_refuses_luminance_chroma_and_partial_windows(tmp_path):
+    # Y, RY, BY (a luminance-chroma image) read as grey would lose its colour; a data window
+    # smaller than the display window would be stretched over the whole sphere.
+    y = np.ones((H, W), np.float32)
+    write_exr(tmp_path / "yc.exr", {"Y": y, "RY": y, "BY": y})
+    with pytest.raises(ValueError, match=r"luminance and chroma \(Y, RY, BY\)"):
+        read_rgb_exr(tmp_path / "yc.exr")
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+              "dataWindow": (np.array([0, 0], np.int32), np.array([W - 1, H // 2 - 1], np.int32)),
+              "displayWindow": (np.array([0, 0], np.int32), np.array([W - 1, H - 1], np.int32))}
+    half_rows = np.ones((H // 2, W), np.float32)
+    OpenEXR.File(header, {"R": half_rows, "G": half_rows, "B": half_rows}).write(str(tmp_path / "window.exr"))
+    with pytest.raises(ValueError, match="data window .* is not its display window"):
+        read_rgb_exr(tmp_path / "window.exr")
+
+
+def test_values_beyond_the_file_type_are_refused_not_written_as_inf(tmp_path):
+    for half, value in ((False, 1e39), (True, 7e4)):
+        rgb = np.ones((H, W, 3))
+        rgb[1, 2, 1] = value
+        with pytest.raises(ValueError, match="channel 'G' holds .* at row 1, column 2, beyond the largest"):
+            write_exr(tmp_path / "big.exr", {"RGB": rgb}, half=half)
+        assert os.listdir(tmp_path) == []
+    write_exr(tmp_path / "inf.exr", {"RGB": np.full((H, W, 3), np.inf)})  # an Inf given is written as given

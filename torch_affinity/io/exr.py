@@ -97,6 +97,11 @@ def read_exr(path: str | os.PathLike) -> dict[str, np.ndarray]:
         ValueError: If ``path`` is not a readable OpenEXR file.
     """
     _, channels = _read_first_part(path, header_only=False)
+    return _arrays(channels)
+
+
+def _arrays(channels: dict) -> dict[str, np.ndarray]:
+    """The bindings' channels as C-contiguous uint32 or float32 arrays (:func:`read_exr`)."""
     result = {}
     for name, channel in channels.items():
         pixels = channel.pixels
@@ -111,7 +116,8 @@ def read_rgb_exr(path: str | os.PathLike) -> np.ndarray:
     Uses the ``R``, ``G``, ``B`` channels (the bindings may present these as
     an interleaved ``"RGB"``/``"RGBA"`` group, but on disk they are separate
     channels, so both cases are handled). If those are missing, a luminance
-    ``Y`` channel is copied to all three colour channels.
+    ``Y`` channel is copied to all three colour channels (a luminance-chroma image, with
+    ``RY`` and ``BY``, is refused, as is one whose data window is not its display window).
 
     Args:
         path: Path to the ``.exr`` file.
@@ -125,9 +131,21 @@ def read_rgb_exr(path: str | os.PathLike) -> np.ndarray:
             ``R``, ``G``, ``B`` nor ``Y`` channels. The message lists the
             channels that were found.
     """
-    channels = read_exr(path)
+    header, stored = _read_first_part(path, header_only=False)
+    window, display = header.get("dataWindow"), header.get("displayWindow")
+    if window is not None and display is not None and not all(np.array_equal(a, b) for a, b in zip(window, display)):
+        # (pixels outside the data window are not black to every reader: refuse rather than stretch)
+        raise ValueError(
+            f"{os.fspath(path)!r}: its data window {[list(map(int, w)) for w in window]} is not its display window "
+            f"{[list(map(int, w)) for w in display]}; an image of the whole display window is needed (crop or pad it)"
+        )
+    channels = _arrays(stored)
     if {"R", "G", "B"} <= channels.keys():
         names = ("R", "G", "B")
+    elif {"RY", "BY"} & channels.keys():
+        raise ValueError(
+            f"{os.fspath(path)!r} stores luminance and chroma (Y, RY, BY), which is not read here; save it as R, G, B"
+        )
     elif "Y" in channels:
         names = ("Y", "Y", "Y")
     else:
@@ -148,7 +166,17 @@ def _to_pixels(name: str, value: np.ndarray, half: bool) -> np.ndarray:
         return np.ascontiguousarray(value, dtype=np.uint32)
     if value.dtype.kind != "f":
         raise TypeError(f"channel {name!r} has unsupported dtype {value.dtype}")
-    return np.ascontiguousarray(value, dtype=np.float16 if half else np.float32)
+    kind = np.float16 if half else np.float32
+    with np.errstate(over="ignore"):
+        pixels = np.ascontiguousarray(value, dtype=kind)
+    grew = np.isinf(pixels) & np.isfinite(value)
+    if grew.any():  # a finite value beyond the file's float type would be written as Inf
+        row, col = (int(i[0]) for i in np.nonzero(grew))
+        raise ValueError(
+            f"channel {name!r} holds {float(value[row, col]):.6g} at row {row}, column {col}, beyond the largest "
+            f"{'half' if half else 'float32'} ({float(np.finfo(kind).max):.6g}) an EXR can store; scale the light down"
+        )
+    return pixels
 
 
 def _prepare_channels(
