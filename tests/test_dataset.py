@@ -233,3 +233,10 @@ def test_bad_arguments(assets: Path, tmp_path: Path, capsys) -> None:
     (tmp_path / "jobs.yaml").write_text("x")
     assert main(["generate", str(tmp_path / "jobs.yaml"), "--out", str(tmp_path / "o")]) == 1
     assert "must be .toml or .json" in capsys.readouterr().err
+
+
+def test_a_manifest_entry_without_a_usable_path_is_not_an_entry(tmp_path: Path) -> None:
+    # (A hand-edited or foreign manifest: a rerun of generate crashed on these with a TypeError.)
+    for items in ([{"path": None}], [{"path": 1}, {"path": "zzz"}], [{"path": ""}, "x", {"path": ["a"]}]):
+        (tmp_path / "manifest.json").write_text(json.dumps({"version": 1, "base_seed": 0, "items": items}))
+        assert dataset._previous_entries(tmp_path) == ({"zzz": {"path": "zzz"}} if {"path": "zzz"} in items else {})

@@ -480,11 +480,12 @@ def _remove_temporaries(out_dir: Path) -> None:
 
 
 def _previous_entries(out_dir: Path) -> dict[str, dict[str, Any]]:
-    """Entries of an existing manifest by path (empty when there is none or it is unreadable)."""
+    """Entries of an existing manifest by path (empty when there is none or it is unreadable;
+    an entry without a path, or whose path is not a non-empty string, is not one)."""
     try:
         with open(out_dir / MANIFEST_NAME, encoding="utf-8") as fh:
             data = json.load(fh)
-        return {e["path"]: e for e in data["items"] if isinstance(e, dict) and "path" in e}
+        return {e["path"]: e for e in data["items"] if isinstance(e, dict) and isinstance(e.get("path"), str) and e["path"]}
     except (OSError, ValueError, KeyError, TypeError):
         return {}
 
