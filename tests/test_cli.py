@@ -353,6 +353,14 @@ def test_bad_input(example: Path, tmp_path: Path, capsys, name: str, old_output:
         assert os.listdir(outdir) == []
 
 
+def test_out_naming_the_points_file_is_refused(example: Path, tmp_path: Path, capsys) -> None:
+    points = tmp_path / "points.npz"
+    points.write_bytes((example / "points.npz").read_bytes())
+    assert main(gather_args(example, points, points=points)) == 1
+    assert "--out names the --points input file" in capsys.readouterr().err
+    assert points.read_bytes() == (example / "points.npz").read_bytes()
+
+
 @pytest.mark.parametrize("rays", [0, -3])
 def test_bad_rays(example: Path, tmp_path: Path, capsys, rays: int) -> None:
     out = tmp_path / "o.npz"

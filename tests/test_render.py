@@ -563,6 +563,11 @@ def test_cli_failures_leave_no_output(assets: Path, tmp_path: Path, capsys, monk
     assert "--rays" in run_fails(["render", str(good), "--out", str(out), "--rays", "0"], capsys)
     assert "scene file not found" in run_fails(["render", str(tmp_path / "none.toml"), "--out", str(out)], capsys)
     assert "same file" in run_fails(["render", str(good), "--out", str(out), "--png", str(out)], capsys)
+    # An output naming an input (the scene's own map) would replace it: refused, the map kept.
+    env_file = load_scene_file(good).environment_file
+    kept = env_file.read_bytes()
+    assert "--out names the environment map input file" in run_fails(["render", str(good), "--out", str(env_file)], capsys)
+    assert env_file.read_bytes() == kept
     # A failure writing the preview takes the image with it.
     import torch_affinity.io.png
 

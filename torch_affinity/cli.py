@@ -245,6 +245,14 @@ def _check_gather_options(args: argparse.Namespace) -> None:
     elif args.mis_fraction is not None:
         check_float("--mis-fraction", args.mis_fraction, 0.0, 1.0, low_open=True, high_open=True)
     _check_output("--out", args.out, ".npz")
+    _refuse_overwriting_inputs("--out", args.out, {"--points": args.points})
+
+
+def _refuse_overwriting_inputs(option: str, out: str, inputs: dict[str, object]) -> None:
+    """Refuse an output ``option`` that names one of the command's input files (it would replace it)."""
+    for name, path in inputs.items():
+        if path and os.path.exists(out) and os.path.exists(path) and os.path.samefile(out, path):
+            raise ValueError(f"{option} names the {name} input file, which it would replace: {out}")
 
 
 def _run_gather(args: argparse.Namespace) -> int:
@@ -362,6 +370,10 @@ def _run_render(args: argparse.Namespace) -> int:
     if args.png:
         _check_output("--png", args.png, ".png")
     description = load_scene_file(args.scene)
+    inputs = {"scene": args.scene, "environment map": description.environment_file, **{f"mesh {m}": m for m in description.mesh_files}}
+    for option, path in (("--out", args.out), ("--png", args.png)):
+        if path:
+            _refuse_overwriting_inputs(option, path, inputs)
     overrides = {"rays": args.rays, "seed": args.seed, "name": args.sampler, "base": args.base}
     settings = dataclasses.replace(description.sampler, **{k: v for k, v in overrides.items() if v is not None})
     if args.base is not None and settings.name != "affinity":
