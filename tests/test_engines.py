@@ -224,12 +224,23 @@ def test_points_nothing_can_occlude_settle_before_their_first_round(room, monkey
         assert torch.equal(again.traced, honest[key].traced) and torch.equal(again.irradiance, honest[key].irradiance), key
 
 
+@pytest.fixture(scope="module")
+def clutter() -> scenes.BuiltinScene:
+    return scenes.clutter(points_per_side=12)
+
+
 @pytest.mark.parametrize("threads,group", [(1, 1), (1, 7), (2, 3), (2, 128), (3, 1000)])
-def test_independent_of_threads_and_groups(room, threads: int, group: int) -> None:
-    scene = room.scene()
-    make = samplers(room.env)["efficient(mis)"]
-    ref = ta.gather_irradiance(scene, room.positions, room.normals, make(), 64, seed=4)
-    got = ta.gather_irradiance(scene, room.positions, room.normals, make(), 64, seed=4, threads=threads, group_size=group)
+@pytest.mark.parametrize("case", ["room efficient(mis)", "clutter efficient(env)", "clutter group of 5"])
+def test_independent_of_threads_and_groups(room, clutter, case: str, threads: int, group: int) -> None:
+    # In clutter some groups settle entirely and draw the base's larger rounds, at a point that
+    # depends on which points share the group: the sums must not depend on the rounds.
+    built = room if case.startswith("room") else clutter
+    scene = built.scene()
+    env = built.env
+    make = {"room efficient(mis)": samplers(env)["efficient(mis)"], "clutter efficient(env)": samplers(env)["efficient(env)"],
+            "clutter group of 5": lambda: ta.AffinitySampler(ta.EnvironmentSampler(env), share="group", share_size=5)}[case]
+    ref = ta.gather_irradiance(scene, built.positions, built.normals, make(), 40, seed=11)
+    got = ta.gather_irradiance(scene, built.positions, built.normals, make(), 40, seed=11, threads=threads, group_size=group)
     assert torch.equal(ref.irradiance, got.irradiance) and torch.equal(ref.variance, got.variance)
     assert torch.equal(ref.traced, got.traced) and torch.equal(ref.candidates, got.candidates)
 

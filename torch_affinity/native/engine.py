@@ -615,6 +615,10 @@ def run(
     finally:  # (no worker uses them any more)
         for ws in held.values():
             _give_back(ws_shape, ws)
+    # The candidates counted but not traced: value 0, so d = -shift each (kernels.update_round).
+    zeros = (sums.count - sums.traced).astype(np.float64)[:, None]
+    sums.sum1 -= zeros * sums.shift
+    sums.sum2 += zeros * (sums.shift * sums.shift)
     return _with_pilot_rays(sums, scratch.traced if pilot_k else None)
 
 

@@ -1235,7 +1235,9 @@ def update_round(
             stats[g, 2] += uu / a
             stats[g, 3] += u_pred * u_pred / a
             stats[g, 4] += inv_a
-    # Candidates counted but not traced: value 0, d = -shift.
+    # Candidates counted but not traced (value 0, d = -shift) are added to the sums once, after
+    # the loop (engine.run: count - traced of them), so that the sums do not depend on how the
+    # candidates fell into rounds (a group whose points all settle draws larger rounds).
     checking = 0
     for g in range(G):
         p = points[g]
@@ -1243,12 +1245,6 @@ def update_round(
         check[g] = 0
         if c == 0:
             continue
-        zeros = c - traced_here[g]
-        if zeros > 0:
-            for ch in range(3):
-                s = shift[p, ch]
-                sum1[p, ch] -= zeros * s
-                sum2[p, ch] += zeros * (s * s)
         count[p] += c
         done[p] += c
         n_traced[p] += traced_here[g]
