@@ -273,6 +273,26 @@ def test_gathers_from_two_threads_at_once(room, shadow) -> None:
         assert torch.equal(alone[key].irradiance, together[key].irradiance) and torch.equal(alone[key].traced, together[key].traced), key
 
 
+@pytest.mark.parametrize("engine", ["native", "torch"])
+def test_one_sampler_in_gathers_from_several_threads_at_once(shadow, engine: str) -> None:
+    """One affinity sampler used by four gathers at once, of different point counts: each gives
+    what it gives alone (the torch engine keeps its rule's state on the rule: they take turns)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    scene = shadow.scene()
+    sampler = ta.AffinitySampler(ta.EnvironmentSampler(shadow.env))
+
+    def job(k: int) -> ta.GatherResult:
+        P = 100 if k % 2 else 37
+        return ta.gather_irradiance(scene, shadow.positions[:P], shadow.normals[:P], sampler, 64, seed=k, engine=engine, threads=1)
+
+    alone = [job(k) for k in range(4)]
+    with ThreadPoolExecutor(4) as pool:
+        together = list(pool.map(job, range(4)))
+    for a, b in zip(alone, together):
+        assert torch.equal(a.irradiance, b.irradiance) and torch.equal(a.traced, b.traced)
+
+
 def test_worker_pools_are_kept_for_a_few_thread_counts(room) -> None:
     """Gathers on many thread counts give the same answers, and only the last
     ``KEPT_POOLS`` counts keep their worker threads."""

@@ -14,7 +14,10 @@ the same arithmetic as fused loops and is checked against this one.
 
 from __future__ import annotations
 
+import contextlib
+import threading
 import time
+import weakref
 
 import torch
 
@@ -26,6 +29,18 @@ from .samplers.record import DirectionSample
 from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins, unoccludable
 from .sequences import make_sequence
 from .validation import MAX_ROUND, MEMORY_LIMIT, candidate_caps
+
+_RULE_LOCKS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_RULE_LOCKS_GUARD = threading.Lock()
+
+
+def _rule_lock(rule: object) -> threading.Lock:
+    """The lock of an acceptance rule's state (one per rule, kept as long as the rule lives)."""
+    with _RULE_LOCKS_GUARD:
+        lock = _RULE_LOCKS.get(rule)
+        if lock is None:
+            lock = _RULE_LOCKS[rule] = threading.Lock()
+        return lock
 
 
 def gather_tiles(
@@ -138,98 +153,101 @@ def gather_rounds(
         ValueError: maps larger than the memory limit (the arguments are checked by
             :func:`~torch_affinity.gather_irradiance`).
     """
-    P = positions.shape[0]
-    target = torch.as_tensor(rays, dtype=torch.int64).expand(P).clone() if P else torch.zeros(0, dtype=torch.int64)
-    adaptive = isinstance(sampler, AffinitySampler)
-    rule = sampler.rule if adaptive else None
-    cap = candidate_caps(target, max_candidates)
-    most = (int(target.max()) if budget == "candidates" else int(cap.max())) if P else 1  # candidates any point may draw
-    # The round: never more than any point can draw (a larger one only draws uncounted candidates),
-    # and at most MAX_ROUND (rounds of a base sampler, a = 1, may be cut freely: same result).
-    K = max(1, min(sampler.round_size if adaptive else most, most, MAX_ROUND))
-    map_bytes = sampler.map_bytes_per_point() if adaptive else 0
-    if map_bytes > MEMORY_LIMIT:
-        raise ValueError(
-            f"one point's affinity map needs about {map_bytes / 2**30:.1f} GiB, more than the limit of {MEMORY_LIMIT / 2**30:.0f} GiB: lower the resolution"
-        )
-    default_tile = max(1, (1 << 16) // K)
-    if map_bytes:
-        default_tile = max(1, min(default_tile, MEMORY_LIMIT // map_bytes))
-    tile_points = tile_points or default_tile
-    share = getattr(rule, "share", 0)
-    if share:  # tiles of whole share groups
-        tile_points = max(share, tile_points // share * share)
-    start_time = time.perf_counter()
-    directions = make_sequence(sequence, sampler.dims, seed)
-    origins = offset_origins(positions, normals, ray_epsilon)
-    settles_free = isinstance(rule, EfficiencyRule) and rule.settles_unoccludable
-    free = unoccludable(scene, origins, normals) if settles_free else None
-    moments = Moments(P)
-    traced = torch.zeros(P, dtype=torch.int64)
-    j = torch.arange(K)
-    total = int(target.sum())  # candidates, or traced rays to reach
-    with progress_bar(total, "candidate" if budget == "candidates" else "ray", progress and total > PROGRESS_CANDIDATES) as bar:
-        for p0 in range(0, P, tile_points):
-            rows = torch.arange(p0, min(P, p0 + tile_points))
-            R = len(rows)
-            if rule is not None:
-                rule.start(R)
-                if share:
-                    rule.set_share_weights(share_weight[rows])
-                if free is not None:
-                    rule.settle_unoccludable(free[rows])
-            pilot_traced = 0
-            if rule is not None and share and rule.pilot:
-                pilot_traced = _pilot(scene, normals, origins, sampler, rows, ids, sequence, seed, rule.pilot)
-            done = torch.zeros(R, dtype=torch.int64)
-            n_traced = torch.zeros(R, dtype=torch.int64)
-            goal, limit = target[rows], cap[rows]
-            active = torch.arange(R)
-            while active.numel():
-                A, ra = active.numel(), rows[active]
-                pid = ra if ids is None else ids[ra]  # the ids keying the points' numbers
-                u = directions.sample(pid, done[active], K).reshape(-1, sampler.dims)  # (A*K, dims)
-                rec = sampler.sample(u, normals[ra, None].expand(A, K, 3).reshape(-1, 3))
-                slots = active.repeat_interleave(K)  # (A*K,) map of each candidate
+    # The rule's state (its maps and statistics) lives on it: two torch gathers of one sampler at
+    # once (from two threads) take turns, rather than share it.
+    with _rule_lock(sampler.rule) if isinstance(sampler, AffinitySampler) else contextlib.nullcontext():
+        P = positions.shape[0]
+        target = torch.as_tensor(rays, dtype=torch.int64).expand(P).clone() if P else torch.zeros(0, dtype=torch.int64)
+        adaptive = isinstance(sampler, AffinitySampler)
+        rule = sampler.rule if adaptive else None
+        cap = candidate_caps(target, max_candidates)
+        most = (int(target.max()) if budget == "candidates" else int(cap.max())) if P else 1  # candidates any point may draw
+        # The round: never more than any point can draw (a larger one only draws uncounted candidates),
+        # and at most MAX_ROUND (rounds of a base sampler, a = 1, may be cut freely: same result).
+        K = max(1, min(sampler.round_size if adaptive else most, most, MAX_ROUND))
+        map_bytes = sampler.map_bytes_per_point() if adaptive else 0
+        if map_bytes > MEMORY_LIMIT:
+            raise ValueError(
+                f"one point's affinity map needs about {map_bytes / 2**30:.1f} GiB, more than the limit of {MEMORY_LIMIT / 2**30:.0f} GiB: lower the resolution"
+            )
+        default_tile = max(1, (1 << 16) // K)
+        if map_bytes:
+            default_tile = max(1, min(default_tile, MEMORY_LIMIT // map_bytes))
+        tile_points = tile_points or default_tile
+        share = getattr(rule, "share", 0)
+        if share:  # tiles of whole share groups
+            tile_points = max(share, tile_points // share * share)
+        start_time = time.perf_counter()
+        directions = make_sequence(sequence, sampler.dims, seed)
+        origins = offset_origins(positions, normals, ray_epsilon)
+        settles_free = isinstance(rule, EfficiencyRule) and rule.settles_unoccludable
+        free = unoccludable(scene, origins, normals) if settles_free else None
+        moments = Moments(P)
+        traced = torch.zeros(P, dtype=torch.int64)
+        j = torch.arange(K)
+        total = int(target.sum())  # candidates, or traced rays to reach
+        with progress_bar(total, "candidate" if budget == "candidates" else "ray", progress and total > PROGRESS_CANDIDATES) as bar:
+            for p0 in range(0, P, tile_points):
+                rows = torch.arange(p0, min(P, p0 + tile_points))
+                R = len(rows)
                 if rule is not None:
-                    pixels, a = sampler.acceptance(slots, rec)
-                    keep = (rec.weight > 0) & sampler.roulette(pid, done[active], K, a, seed)
-                else:
-                    a = torch.ones_like(rec.weight)
-                    keep = rec.weight > 0
-                dark = dark_rays(scene, rec.Le)
-                if dark is not None:  # value 0 whatever they hit: counted, not traced
-                    keep &= ~dark
-                keep = keep.reshape(A, K)
-                if budget == "candidates":
-                    counted = j[None] < (goal[active] - done[active])[:, None]
-                else:  # stop at the goal-th traced ray, and at the cap
-                    before = torch.cumsum(keep, 1) - keep.to(torch.int64)  # kept ones earlier in the round
-                    counted = (before < (goal[active] - n_traced[active])[:, None]) & (j[None] < (limit[active] - done[active])[:, None])
-                keep &= counted
-                weight = torch.where(keep.reshape(-1), rec.weight / a, 0.0)  # (A*K,) roulette-weighted
-                idx, counts = traced_rays(weight, A)
-                Le_predicted = rec.Le[idx]
-                L, w = shade(scene, idx, traced_origins(origins[ra], counts), traced_directions(rec.wi, idx), rec.Le, weight)
-                if rule is not None and idx.numel():
-                    returned = L[idx] * (w[idx] > 0)[:, None]  # radiance the traced rays brought back
-                    base_weight = rec.weight[idx]
-                    rule.observe(Feedback(
-                        slots[idx], pixels[:, idx], a[idx], returned, Le_predicted,
-                        luminance(returned.to(torch.float64)) * base_weight, luminance(Le_predicted.to(torch.float64)) * base_weight,
-                    ))
-                if rule is not None:  # 1 - a of the counted candidates that met the rule (in the support, not dark)
-                    met = counted & (rec.weight > 0).reshape(A, K) & (True if dark is None else ~dark.reshape(A, K))
-                    rule.count(active, counted.sum(1), torch.where(met, 1.0 - a.reshape(A, K), 0.0).sum(1))
-                moments.add(ra, L.view(A, K, 3), w.view(A, K), counted)
-                done[active] += counted.sum(1)
-                n_traced[active] += counts
-                if budget == "candidates":
-                    still = done[active] < goal[active]
-                else:
-                    still = (n_traced[active] < goal[active]) & (done[active] < limit[active])
-                active = active[still]
-                bar.update(int(counted.sum()) if budget == "candidates" else int(counts.sum()))
-            traced[rows] = n_traced + pilot_traced  # the pilot's rays were traced too
-    mean, var = moments.mean_and_variance()
-    return GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time)
+                    rule.start(R)
+                    if share:
+                        rule.set_share_weights(share_weight[rows])
+                    if free is not None:
+                        rule.settle_unoccludable(free[rows])
+                pilot_traced = 0
+                if rule is not None and share and rule.pilot:
+                    pilot_traced = _pilot(scene, normals, origins, sampler, rows, ids, sequence, seed, rule.pilot)
+                done = torch.zeros(R, dtype=torch.int64)
+                n_traced = torch.zeros(R, dtype=torch.int64)
+                goal, limit = target[rows], cap[rows]
+                active = torch.arange(R)
+                while active.numel():
+                    A, ra = active.numel(), rows[active]
+                    pid = ra if ids is None else ids[ra]  # the ids keying the points' numbers
+                    u = directions.sample(pid, done[active], K).reshape(-1, sampler.dims)  # (A*K, dims)
+                    rec = sampler.sample(u, normals[ra, None].expand(A, K, 3).reshape(-1, 3))
+                    slots = active.repeat_interleave(K)  # (A*K,) map of each candidate
+                    if rule is not None:
+                        pixels, a = sampler.acceptance(slots, rec)
+                        keep = (rec.weight > 0) & sampler.roulette(pid, done[active], K, a, seed)
+                    else:
+                        a = torch.ones_like(rec.weight)
+                        keep = rec.weight > 0
+                    dark = dark_rays(scene, rec.Le)
+                    if dark is not None:  # value 0 whatever they hit: counted, not traced
+                        keep &= ~dark
+                    keep = keep.reshape(A, K)
+                    if budget == "candidates":
+                        counted = j[None] < (goal[active] - done[active])[:, None]
+                    else:  # stop at the goal-th traced ray, and at the cap
+                        before = torch.cumsum(keep, 1) - keep.to(torch.int64)  # kept ones earlier in the round
+                        counted = (before < (goal[active] - n_traced[active])[:, None]) & (j[None] < (limit[active] - done[active])[:, None])
+                    keep &= counted
+                    weight = torch.where(keep.reshape(-1), rec.weight / a, 0.0)  # (A*K,) roulette-weighted
+                    idx, counts = traced_rays(weight, A)
+                    Le_predicted = rec.Le[idx]
+                    L, w = shade(scene, idx, traced_origins(origins[ra], counts), traced_directions(rec.wi, idx), rec.Le, weight)
+                    if rule is not None and idx.numel():
+                        returned = L[idx] * (w[idx] > 0)[:, None]  # radiance the traced rays brought back
+                        base_weight = rec.weight[idx]
+                        rule.observe(Feedback(
+                            slots[idx], pixels[:, idx], a[idx], returned, Le_predicted,
+                            luminance(returned.to(torch.float64)) * base_weight, luminance(Le_predicted.to(torch.float64)) * base_weight,
+                        ))
+                    if rule is not None:  # 1 - a of the counted candidates that met the rule (in the support, not dark)
+                        met = counted & (rec.weight > 0).reshape(A, K) & (True if dark is None else ~dark.reshape(A, K))
+                        rule.count(active, counted.sum(1), torch.where(met, 1.0 - a.reshape(A, K), 0.0).sum(1))
+                    moments.add(ra, L.view(A, K, 3), w.view(A, K), counted)
+                    done[active] += counted.sum(1)
+                    n_traced[active] += counts
+                    if budget == "candidates":
+                        still = done[active] < goal[active]
+                    else:
+                        still = (n_traced[active] < goal[active]) & (done[active] < limit[active])
+                    active = active[still]
+                    bar.update(int(counted.sum()) if budget == "candidates" else int(counts.sum()))
+                traced[rows] = n_traced + pilot_traced  # the pilot's rays were traced too
+        mean, var = moments.mean_and_variance()
+        return GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time)
