@@ -212,6 +212,41 @@ class TestShadowEdge:
         torch.testing.assert_close(r.irradiance[0, 0], torch.tensor(self.E0, dtype=torch.float64), rtol=1e-2, atol=0)
 
 
+@pytest.mark.parametrize("engine", ["native", "torch"])
+@pytest.mark.parametrize("size,degrees", [(1000.0, 45.0), (200.0, 30.0), (1000.0, 0.0)])
+def test_points_near_the_origin_of_a_large_tilted_triangle_do_not_hit_it(engine: str, size: float, degrees: float) -> None:
+    """Under a constant sky with nothing above, cosine sampling gives exactly pi at every point
+    of a triangle. The plane of a triangle of thousands of units tilted off the axes is known to
+    ulps of its extent, not of the point's coordinates: without the triangle's own error in the
+    offset, 204 of 256 points near the origin hit their own triangle (a mean of 0.64, not pi)."""
+    t = math.radians(degrees)
+    axis = np.array([math.sin(t) * 0.6, math.sin(t) * 0.8, math.cos(t)])
+    u = np.cross(axis, [0.3, 0.1, 0.9])
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    V = np.array([-size * u - size * v, 2 * size * u - size * v, -size * u + 2 * size * v], np.float32).astype(np.float64)
+    n = np.cross(V[1] - V[0], V[2] - V[0])
+    n /= np.linalg.norm(n)
+    rng = np.random.default_rng(0)
+    Q = rng.uniform(-1, 1, (256, 1)) * u + rng.uniform(-1, 1, (256, 1)) * v
+    Q -= ((Q - V[0]) @ n)[:, None] * n  # on the (float32) triangle's plane
+    r = ta.gather_irradiance(ta.Scene(V, np.array([[0, 1, 2]])), torch.from_numpy(Q), torch.from_numpy(np.tile(n, (256, 1))),
+                             ta.CosineSampler(ta.EnvironmentMap.constant(1.0, 16)), 64, engine=engine)
+    torch.testing.assert_close(r.irradiance, torch.full((256, 3), math.pi, dtype=torch.float64), rtol=1e-12, atol=0)
+
+
+def test_triangle_errors_follow_tilt_and_extent() -> None:
+    from torch_affinity.scene import OFFSET_ULPS, triangle_errors
+
+    flat = np.array([[-1e3, -1e3, 5.0], [1e3, -1e3, 5.0], [0.0, 1e3, 5.0]], np.float32)  # normal to z: exact
+    small = np.array([[0, 0, 0], [1e-3, 0, 1e-3], [0, 1e-3, 0]], np.float32)  # tilted but small
+    tilted = np.array([[0, 0, 0], [2e3, 0, 2e3], [0, 2e3, 0]], np.float32)  # 45 degrees about y, large
+    errors = triangle_errors(np.concatenate([flat, small, tilted]), np.arange(9).reshape(3, 3))
+    assert errors[0] < 1e-40 and errors[1] < 1e-7  # (a point's own offset is at least 1e-5)
+    ulp = float(np.spacing(np.float32(2e3)))
+    assert errors[2] == pytest.approx(OFFSET_ULPS * 2 * ulp / math.sqrt(2), rel=1e-6)
+
+
 @pytest.mark.parametrize(
     "positions,normals,message",
     [

@@ -211,7 +211,7 @@ def _gather_ordered(
     if engine == "native" and not runs_natively:
         raise ValueError(f"the native engine cannot run {type(sampler).__name__} (multi-ray, user-defined sampler or rating): use engine='torch'")
     if engine != "torch" and runs_natively:
-        origins = offset_origins(positions, normals, ray_epsilon)
+        origins = offset_origins(positions, normals, ray_epsilon, scene)
         total = int(goal.sum())
         with progress_bar(total, "ray" if traced_budget else "candidate", progress and total > PROGRESS_CANDIDATES) as bar:
             sums = native.run(

@@ -8,6 +8,7 @@ code (:meth:`Scene.native_embree`).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import threading
@@ -34,21 +35,25 @@ MESH_FORMATS = (".ply", ".obj", ".glb", ".gltf", ".stl", ".off")
 """Triangle-mesh file formats :meth:`Scene.from_file` reads."""
 
 
-def offset_origins(positions: torch.Tensor, normals: torch.Tensor, epsilon: float = DEFAULT_RAY_EPSILON) -> torch.Tensor:
+def offset_origins(positions: torch.Tensor, normals: torch.Tensor, epsilon: float = DEFAULT_RAY_EPSILON, scene: Scene | None = None) -> torch.Tensor:
     """Ray origins moved off the surface along the normal.
 
-    The offset is ``max(epsilon, OFFSET_ULPS * ulp32(max_k |p_k|))``: the floating-point error of a
-    float32 position is a few ulps of its own largest coordinate (pbrt-v4 offsets by its error
-    bound), so the offset grows with the magnitude of the point's coordinates, not with the size of
-    the scene (a 200-unit ground plane does not move shadow edges near the origin), and an occluder
-    1e-3 |p| above a point is found at any |p| (the offset is about 7.6e-6 |p|). ``epsilon`` is the
-    small absolute floor near the origin. The origin is rounded to float32 after offsetting.
+    The offset is ``max(epsilon, OFFSET_ULPS * ulp32(max_k |p_k|), surface)``: the floating-point
+    error of a float32 position is a few ulps of its own largest coordinate (pbrt-v4 offsets by
+    its error bound), so the offset grows with the magnitude of the point's coordinates, not with
+    the size of the scene (a 200-unit ground plane does not move shadow edges near the origin),
+    and an occluder 1e-3 |p| above a point is found at any |p| (the offset is about 7.6e-6 |p|).
+    ``epsilon`` is the small absolute floor near the origin. With ``scene``, ``surface`` is the
+    error of the triangle the point lies on (:func:`surface_offsets`): a large tilted triangle's
+    plane is only known to ulps of its extent, wherever the point is on it. The origin is rounded
+    to float32 after offsetting.
 
     Args:
         positions: (P, 3) shading points (coordinates at most
             :data:`~torch_affinity.validation.MAX_COORDINATE`, checked by ``check_points``).
         normals: (P, 3) unit normals on the side the rays leave from.
         epsilon: absolute floor of the offset, in (0, :data:`~torch_affinity.validation.MAX_RAY_EPSILON`].
+        scene: the occluders, whose triangles under the points may call for more (or ``None``).
 
     Returns:
         (P, 3) float32 origins.
@@ -62,10 +67,63 @@ def offset_origins(positions: torch.Tensor, normals: torch.Tensor, epsilon: floa
     # (numpy: the same IEEE operations as torch's, at a fifth of the call overhead)
     p = positions.detach().to(torch.float64).numpy()
     a = np.abs(p)
-    magnitude = np.maximum(np.maximum(a[..., 0], a[..., 1]), a[..., 2])[..., None].astype(np.float32)
-    ulp = (np.nextafter(magnitude, np.float32(math.inf)) - magnitude).astype(np.float64)
-    offset = np.maximum(OFFSET_ULPS * ulp, epsilon)
-    return torch.from_numpy((p + normals.detach().to(torch.float64).numpy() * offset).astype(np.float32))
+    offset = np.maximum(OFFSET_ULPS * _ulp32(np.maximum(np.maximum(a[..., 0], a[..., 1]), a[..., 2])[..., None]), epsilon)
+    n = normals.detach().to(torch.float64).numpy()
+    if scene is not None and len(p):
+        offset = np.maximum(offset, surface_offsets(scene, p, n, offset[:, 0])[:, None])
+    return torch.from_numpy((p + n * offset).astype(np.float32))
+
+
+def _ulp32(x: np.ndarray) -> np.ndarray:
+    """float32 ulps of non-negative float64 magnitudes ``x``, as float64."""
+    m = x.astype(np.float32)
+    return (np.nextafter(m, np.float32(math.inf)) - m).astype(np.float64)
+
+
+def triangle_errors(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
+    """(F,) float64 how far a point on each triangle may find the triangle's plane, as Embree
+    tests rays against it: ``OFFSET_ULPS * sum_k |n_k| ulp32(range_k)``.
+
+    Embree takes the float32 vertices relative to the ray origin, so along axis ``k`` the plane
+    is known to about ``ulp32(max_i |v_ik - o_k|)``, at most an ulp of the triangle's extent
+    ``range_k`` along that axis for an origin on it; along the unit normal ``n`` that is the sum
+    weighted by ``|n_k|`` (0 for a triangle normal to an axis: its vertices share that coordinate
+    exactly, whatever its size). A 3000-unit triangle tilted by 45 degrees: about 0.013.
+    """
+    out = np.empty(len(faces), np.float64)
+    for start in range(0, len(faces), chunk):
+        tri = vertices[faces[start:start + chunk]].astype(np.float64)  # (f, 3 vertices, 3)
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        out[start:start + chunk] = OFFSET_ULPS * (np.abs(n) * _ulp32(np.ptp(tri, axis=1))).sum(1)
+    return out
+
+
+def surface_offsets(scene: Scene, positions: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(P,) float64 offsets the triangle each point lies on calls for (0 where none calls for
+    more than ``offsets``, the (P,) float64 offsets of the points' own coordinates).
+
+    Only the points whose own offset is below the scene's largest :func:`triangle_errors` are
+    probed (none in a scene of axis-aligned or small triangles): rays from the point along
+    ``+n`` and ``-n`` (``normals``: (P, 3) float64 unit) find the triangles within their own
+    error of it (or within its own offset), whose errors it must then clear.
+
+    Args:
+        scene: the triangles; positions: (P, 3) float64 points.
+    """
+    need = np.zeros(len(positions), np.float64)
+    probe = np.flatnonzero(offsets < scene.largest_triangle_error)
+    if not len(probe):
+        return need
+    origins = positions[probe].astype(np.float32)
+    for sign in (1.0, -1.0):
+        prim, distance = scene.closest_hits(origins, (sign * normals[probe]).astype(np.float32))
+        hit = np.flatnonzero(prim >= 0)
+        error = scene.triangle_errors[prim[hit]]
+        under = distance[hit] <= np.maximum(error, offsets[probe[hit]])  # the point's own surface
+        at = probe[hit[under]]
+        need[at] = np.maximum(need[at], error[under])
+    return need
 
 
 def unoccludable(scene: Scene | None, origins: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
@@ -274,6 +332,26 @@ class Scene:
             range(self.threads),
         )
         return np.concatenate(list(parts))
+
+    @functools.cached_property
+    def triangle_errors(self) -> np.ndarray:
+        """(F,) float64 :func:`triangle_errors` of the scene's triangles (computed on first use)."""
+        return triangle_errors(self.vertices, self.faces)
+
+    @functools.cached_property
+    def largest_triangle_error(self) -> float:
+        """The largest of :attr:`triangle_errors`: a point whose own offset is at least this needs no probe."""
+        return float(self.triangle_errors.max())
+
+    def closest_hits(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The triangle each ray (N, 3) float32 hits first, or -1, as (N,) int32, and its distance,
+        (N,) float32 (huge where nothing is hit): from the native engine's Embree scene, or
+        embreex's where the native library cannot be loaded (the same answers)."""
+        try:
+            return self.native_embree().closest_hits(origins, directions)
+        except RuntimeError:
+            out = self._embree.run(np.ascontiguousarray(origins, np.float32), np.ascontiguousarray(directions, np.float32), query="INTERSECT", output=1)
+            return out["primID"].astype(np.int32), out["tfar"].astype(np.float32)
 
     def occluded(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
         """Whether each ray hits any triangle (Embree OCCLUDED query).
