@@ -986,6 +986,34 @@ def test_bad_ratings_are_refused(value: float) -> None:
 
 
 @pytest.mark.parametrize(
+    "shape_of",
+    [lambda L: torch.ones(L.shape[0], 1, dtype=torch.float64), lambda L: True, lambda L: [1.0] * L.shape[0]],
+    ids=["(N, 1)", "a bool", "a list"],
+)
+def test_ratings_of_the_wrong_shape_are_refused(shape_of) -> None:
+    c = case("half_plane")
+    pos, nrm = up_points(4)
+    with pytest.raises(ValueError, match=r"rating must return a \(\d+,\) tensor"):
+        gather_adaptive(c.scene, pos, nrm, AffinitySampler(make_base("env", c.env), rule="paper", rating=lambda L, Le: shape_of(L)), 64, seed=1)
+
+
+@pytest.mark.parametrize(
+    "kwargs,message",
+    [
+        (dict(tol=2.0), "tol applies to the paper rule only"),
+        (dict(rating=lambda L, Le: L[:, 0]), "rating applies to the paper rule only"),
+        (dict(rule="paper", floor=0.2), "floor applies to the efficient rule only"),
+        (dict(rule="paper", candidate_cost=1.0), "candidate_cost applies to the efficient rule only"),
+        (dict(rule="paper", rating="luminance"), "rating must be a function"),
+    ],
+)
+def test_an_option_of_the_other_rule_is_refused(kwargs: dict, message: str) -> None:
+    # (It would be ignored: the efficient rule has no tolerance or rating, the paper's no floor or cost.)
+    with pytest.raises(ValueError, match=message):
+        AffinitySampler(make_base("env", constant_env()), **kwargs)
+
+
+@pytest.mark.parametrize(
     "kwargs",
     [
         dict(rule="nope"),

@@ -939,3 +939,11 @@ def test_a_mixture_refuses_techniques_it_cannot_combine() -> None:
             mixture(ta.PowerMISSampler(ta.EnvironmentSampler(one), ta.CosineSampler(one)), ta.CosineSampler(one))
         # Two maps of the same light are the same map.
         mixture(ta.EnvironmentSampler(one), ta.CosineSampler(ta.EnvironmentMap.constant(1.0, 8)))
+
+
+@pytest.mark.parametrize("make", [ta.EnvironmentSampler, ta.CosineSampler, ta.ProductSampler])
+def test_a_sampler_needs_an_environment_map(make) -> None:
+    with pytest.raises(ValueError, match=f"{make.__name__} needs an EnvironmentMap, got NoneType"):
+        make(None)
+    with pytest.raises(ValueError, match=r"got Tensor \(wrap the radiance"):
+        make(torch.ones(4, 8, 3))

@@ -337,6 +337,16 @@ def test_bad_occluder_radiance() -> None:
         Scene.from_trimesh([a, b], radiance=[[1, 2, 3]])  # one triple for two meshes
 
 
+def test_what_is_not_a_mesh_is_named() -> None:
+    a, b = two_meshes()
+    with pytest.raises(ValueError, match=r"geometry\[1\] is a str, not a trimesh.Trimesh"):
+        Scene.from_trimesh([a, "x"])
+    with pytest.raises(ValueError, match="occluder radiance must be numbers"):
+        Scene.from_trimesh([a, b], radiance=["a", "b", "c", "d", "e", "f"])
+    with pytest.raises(ValueError, match="mesh_ids must number the meshes from 0, below the 320 faces"):
+        Scene(a.vertices, a.faces, mesh_ids=np.full(len(a.faces), 10**12))  # (not a 10 TiB radiance table)
+
+
 def test_file_negative_radiance(tmp_path) -> None:
     path = tmp_path / "box.obj"
     unit_box().export(path)

@@ -222,3 +222,12 @@ class EnvironmentMap:
     def eval(self, wi: torch.Tensor) -> torch.Tensor:
         """Unoccluded radiance (N, 3) float32 arriving from world directions ``wi`` (N, 3)."""
         return self._flat_rgb[self.pixel_index(wi)]
+
+
+def check_environment_map(env: object, who: str) -> EnvironmentMap:
+    """``env`` if it is an :class:`EnvironmentMap`; else a ValueError naming ``who`` needs one
+    (a tensor or None would fail deep inside the sampler's tables, or at gather time)."""
+    if not isinstance(env, EnvironmentMap):
+        hint = " (wrap the radiance: EnvironmentMap(rgb))" if isinstance(env, (torch.Tensor, np.ndarray)) else ""
+        raise ValueError(f"{who} needs an EnvironmentMap, got {type(env).__name__}{hint}")
+    return env

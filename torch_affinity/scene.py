@@ -35,7 +35,9 @@ MESH_FORMATS = (".ply", ".obj", ".glb", ".gltf", ".stl", ".off")
 """Triangle-mesh file formats :meth:`Scene.from_file` reads."""
 
 
-def offset_origins(positions: torch.Tensor, normals: torch.Tensor, epsilon: float = DEFAULT_RAY_EPSILON, scene: Scene | None = None) -> torch.Tensor:
+def offset_origins(
+    positions: torch.Tensor, normals: torch.Tensor, epsilon: float = DEFAULT_RAY_EPSILON, scene: Scene | None = None, native: bool = True
+) -> torch.Tensor:
     """Ray origins moved off the surface along the normal.
 
     The offset is ``max(epsilon, OFFSET_ULPS * ulp32(max_k |p_k|), surface)``: the floating-point
@@ -54,6 +56,8 @@ def offset_origins(positions: torch.Tensor, normals: torch.Tensor, epsilon: floa
         normals: (P, 3) unit normals on the side the rays leave from.
         epsilon: absolute floor of the offset, in (0, :data:`~torch_affinity.validation.MAX_RAY_EPSILON`].
         scene: the occluders, whose triangles under the points may call for more (or ``None``).
+        native: probe them with the native engine's Embree scene (else embreex's: the torch
+            engine's, so that a gather builds one BVH).
 
     Returns:
         (P, 3) float32 origins.
@@ -70,7 +74,7 @@ def offset_origins(positions: torch.Tensor, normals: torch.Tensor, epsilon: floa
     offset = np.maximum(OFFSET_ULPS * _ulp32(np.maximum(np.maximum(a[..., 0], a[..., 1]), a[..., 2])[..., None]), epsilon)
     n = normals.detach().to(torch.float64).numpy()
     if scene is not None and len(p):
-        offset = np.maximum(offset, surface_offsets(scene, p, n, offset[:, 0])[:, None])
+        offset = np.maximum(offset, surface_offsets(scene, p, n, offset[:, 0], native)[:, None])
     return torch.from_numpy((p + n * offset).astype(np.float32))
 
 
@@ -99,7 +103,7 @@ def triangle_errors(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1 << 1
     return out
 
 
-def surface_offsets(scene: Scene, positions: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+def surface_offsets(scene: Scene, positions: np.ndarray, normals: np.ndarray, offsets: np.ndarray, native: bool = True) -> np.ndarray:
     """(P,) float64 offsets the triangle each point lies on calls for (0 where none calls for
     more than ``offsets``, the (P,) float64 offsets of the points' own coordinates).
 
@@ -109,7 +113,7 @@ def surface_offsets(scene: Scene, positions: np.ndarray, normals: np.ndarray, of
     error of it (or within its own offset), whose errors it must then clear.
 
     Args:
-        scene: the triangles; positions: (P, 3) float64 points.
+        scene: the triangles; positions: (P, 3) float64 points; native: as in :func:`offset_origins`.
     """
     need = np.zeros(len(positions), np.float64)
     probe = np.flatnonzero(offsets < scene.largest_triangle_error)
@@ -117,7 +121,7 @@ def surface_offsets(scene: Scene, positions: np.ndarray, normals: np.ndarray, of
         return need
     origins = positions[probe].astype(np.float32)
     for sign in (1.0, -1.0):
-        prim, distance = scene.closest_hits(origins, (sign * normals[probe]).astype(np.float32))
+        prim, distance = scene.closest_hits(origins, (sign * normals[probe]).astype(np.float32), native)
         hit = np.flatnonzero(prim >= 0)
         error = scene.triangle_errors[prim[hit]]
         under = distance[hit] <= np.maximum(error, offsets[probe[hit]])  # the point's own surface
@@ -220,6 +224,8 @@ class Scene:
             ids = np.asarray(mesh_ids)
             if ids.shape != (len(faces),) or ids.dtype.kind not in "iu" or int(ids.min()) < 0:
                 raise ValueError(f"mesh_ids must be ({len(faces)},) non-negative integers, one per face, got {ids.dtype} of shape {ids.shape}")
+            if int(ids.max()) >= len(faces):  # (ids number meshes: there are at most as many as faces)
+                raise ValueError(f"mesh_ids must number the meshes from 0, below the {len(faces)} faces, got {int(ids.max())}")
             self.mesh_ids = ids.astype(np.int64)
         n_meshes = int(self.mesh_ids.max()) + 1
         radiance = np.zeros((n_meshes, 3), np.float32) if radiance is None else check_mesh_radiance(radiance, n_meshes)
@@ -253,8 +259,14 @@ class Scene:
             meshes = [geometry]
         else:
             meshes = list(geometry)
+            for k, m in enumerate(meshes):
+                if not isinstance(m, trimesh.Trimesh):
+                    raise ValueError(f"geometry[{k}] is a {type(m).__name__}, not a trimesh.Trimesh (a triangle mesh)")
         if radiance is not None:  # one triple per mesh given, empty meshes included: keep them aligned
-            radiance = np.asarray(radiance, np.float64)
+            try:
+                radiance = np.asarray(radiance, np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(f"occluder radiance must be numbers, one RGB triple per mesh, got {radiance!r}") from None
             if radiance.size != 3 * len(meshes):
                 raise ValueError(f"occluder radiance must be {len(meshes)} RGB triples (one per mesh), got {radiance.size} values")
             radiance = radiance.reshape(-1, 3)[[k for k, m in enumerate(meshes) if len(m.faces)]]
@@ -343,15 +355,17 @@ class Scene:
         """The largest of :attr:`triangle_errors`: a point whose own offset is at least this needs no probe."""
         return float(self.triangle_errors.max())
 
-    def closest_hits(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def closest_hits(self, origins: np.ndarray, directions: np.ndarray, native: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """The triangle each ray (N, 3) float32 hits first, or -1, as (N,) int32, and its distance,
-        (N,) float32 (huge where nothing is hit): from the native engine's Embree scene, or
-        embreex's where the native library cannot be loaded (the same answers)."""
+        (N,) float32 (huge where nothing is hit): from the native engine's Embree scene
+        (``native``, unless its library cannot be loaded) or embreex's (the same answers)."""
         try:
-            return self.native_embree().closest_hits(origins, directions)
+            if native:
+                return self.native_embree().closest_hits(origins, directions)
         except RuntimeError:
-            out = self._embree.run(np.ascontiguousarray(origins, np.float32), np.ascontiguousarray(directions, np.float32), query="INTERSECT", output=1)
-            return out["primID"].astype(np.int32), out["tfar"].astype(np.float32)
+            pass
+        out = self._embree.run(np.ascontiguousarray(origins, np.float32), np.ascontiguousarray(directions, np.float32), query="INTERSECT", output=1)
+        return out["primID"].astype(np.int32), out["tfar"].astype(np.float32)
 
     def occluded(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
         """Whether each ray hits any triangle (Embree OCCLUDED query).

@@ -64,7 +64,7 @@ def gather_tiles(
     start_time = time.perf_counter()
     P, M, S = positions.shape[0], int(rays), sampler.rays_per_candidate
     seq = make_sequence(sequence, sampler.dims, seed)
-    origins = offset_origins(positions, normals, ray_epsilon, scene)
+    origins = offset_origins(positions, normals, ray_epsilon, scene, native=False)
     moments = Moments(P)
     traced = torch.zeros(P, dtype=torch.int64)
     tile = max(1, tile_rays // (M * S))
@@ -179,7 +179,7 @@ def gather_rounds(
             tile_points = max(share, tile_points // share * share)
         start_time = time.perf_counter()
         directions = make_sequence(sequence, sampler.dims, seed)
-        origins = offset_origins(positions, normals, ray_epsilon, scene)
+        origins = offset_origins(positions, normals, ray_epsilon, scene, native=False)
         settles_free = isinstance(rule, EfficiencyRule) and rule.settles_unoccludable
         free = unoccludable(scene, origins, normals) if settles_free else None
         moments = Moments(P)

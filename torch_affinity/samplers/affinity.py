@@ -124,6 +124,9 @@ class PaperRule:
     def observe(self, feedback: Feedback) -> None:
         """Rate the traced rays (returned against predicted radiance) into the map, weights ``1 / a``."""
         r = self.rating(feedback.L, feedback.Le)
+        if not isinstance(r, torch.Tensor) or r.shape != feedback.L.shape[:1]:
+            got = tuple(r.shape) if isinstance(r, torch.Tensor) else type(r).__name__
+            raise ValueError(f"rating must return a ({feedback.L.shape[0]},) tensor, one rating a ray, got {got}")
         if bool((r < 0).any()) or not bool(torch.isfinite(r).all()):
             raise ValueError("ratings must be finite and non-negative")
         self.map.update(feedback.slots, None, r, 1.0 / feedback.a, feedback.pixels)
@@ -457,15 +460,16 @@ class AffinitySampler:
         rule: ``"efficient"`` (default) or ``"paper"``.
         resolution: rows of the finest map level (columns are twice as many).
         levels: pyramid levels (``"paper"`` rule only).
-        tol: the paper's tolerance (``"paper"`` only); 0 disables rejection.
+        tol: the paper's tolerance (``"paper"`` only; default 1); 0 disables rejection.
         prior: ``"paper"``: weight of the cleared pixels' average of 1 (default 1);
             ``"efficient"``: pseudo-rays of the point's average second moment in every cell
             (default :data:`EFFICIENT_PRIOR`, 1).
         round_size: candidates per point per round; the map is updated between rounds.
         rating: rating of a traced ray ``(L, Le) -> r`` (``"paper"`` only); default
             :func:`luminance_ratio`.
-        floor: lowest acceptance of the ``"efficient"`` rule.
-        candidate_cost: cost of a candidate relative to a traced ray (``"efficient"`` only).
+        floor: lowest acceptance of the ``"efficient"`` rule (default 0.1).
+        candidate_cost: cost of a candidate relative to a traced ray (``"efficient"`` only;
+            default 0.25). An option of one rule given with the other is an error.
         adapt: ``"auto"`` (default): with the ``"efficient"`` rule, a point *settles* after its
             first :data:`SETTLE_CANDIDATES` candidates (or its first round, if larger) when none of
             its rays returned less than the base predicted (nothing occluded them), or when all of
@@ -512,12 +516,12 @@ class AffinitySampler:
         rule: str = "efficient",
         resolution: int | None = None,
         levels: int | None = None,
-        tol: float = 1.0,
+        tol: float | None = None,
         prior: float | None = None,
         round_size: int = 16,
         rating: Rating | None = None,
-        floor: float = 0.1,
-        candidate_cost: float = 0.25,
+        floor: float | None = None,
+        candidate_cost: float | None = None,
         adapt: str = "auto",
         share: str = "none",
         share_size: int = 16,
@@ -541,9 +545,16 @@ class AffinitySampler:
             resolution = check_int("resolution", resolution, 1, MAX_MAP_RESOLUTION)
         if levels is not None:
             levels = check_int("levels", levels, 1, MAX_MAP_LEVELS)
-        tol = check_float("tol", tol, 0.0, 1e12)
-        floor = check_float("floor", floor, 0.0, 1.0, low_open=True)
-        candidate_cost = check_float("candidate_cost", candidate_cost, 0.0, 1e6)
+        # Each rule's own options are refused with the other (they would be ignored).
+        given = {"tol": tol, "rating": rating} if rule == "efficient" else {"floor": floor, "candidate_cost": candidate_cost}
+        for name, value in given.items():
+            if value is not None:
+                raise ValueError(f"{name} applies to the {'paper' if rule == 'efficient' else 'efficient'} rule only, not to rule={rule!r}")
+        if rating is not None and not callable(rating):
+            raise ValueError(f"rating must be a function (L, Le) -> (N,) ratings, got {type(rating).__name__}")
+        tol = check_float("tol", 1.0 if tol is None else tol, 0.0, 1e12)
+        floor = check_float("floor", 0.1 if floor is None else floor, 0.0, 1.0, low_open=True)
+        candidate_cost = check_float("candidate_cost", 0.25 if candidate_cost is None else candidate_cost, 0.0, 1e6)
         if prior is not None:
             prior = check_float("prior", prior, 0.0, 1e9, low_open=rule == "efficient")
         self.base, self.rule_name, self.round_size, self.adapt, self.share = base, rule, int(round_size), adapt, share

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from ..envmap import EnvironmentMap
+from ..envmap import EnvironmentMap, check_environment_map
 from ..warp import cosine_hemisphere_pdf, square_to_cosine_hemisphere, to_world
 from .record import DirectionSample
 
@@ -26,7 +26,7 @@ class CosineSampler:
     rays_per_candidate = 1
 
     def __init__(self, env: EnvironmentMap) -> None:
-        self.env = env
+        self.env = check_environment_map(env, "CosineSampler")
 
     def sample(self, u: torch.Tensor, n: torch.Tensor) -> DirectionSample:
         """Sample one direction per row.

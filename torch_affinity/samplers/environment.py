@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ..envmap import EnvironmentMap, luminance, row_cos_edges
+from ..envmap import EnvironmentMap, check_environment_map, luminance, row_cos_edges
 from ..warp import TWO_PI
 from .distribution import Distribution2D
 from .record import DirectionSample
@@ -101,7 +101,7 @@ class EnvironmentSampler:
     rays_per_candidate = 1
 
     def __init__(self, env: EnvironmentMap) -> None:
-        self.env = env
+        self.env = check_environment_map(env, "EnvironmentSampler")
         H, W = env.height, env.width
         self.cos_edges = row_cos_edges(H)
         lum, mass = pixel_mass(env)

@@ -56,7 +56,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..envmap import EnvironmentMap
+from ..envmap import EnvironmentMap, check_environment_map
 from ..warp import TWO_PI
 from .distribution import cdf_rows, fit_guide, invert_cdf
 from .environment import INSIDE, _directions, pixel_mass, row_cos_edges
@@ -358,7 +358,7 @@ class ProductSampler:
     rays_per_candidate = 1
 
     def __init__(self, env: EnvironmentMap, bins: int = DEFAULT_BINS, cells: int = DEFAULT_CELLS) -> None:
-        self.env = env
+        self.env = check_environment_map(env, "ProductSampler")
         self.tables = product_tables(env, bins, cells)
         self.cos_edges = row_cos_edges(env.height)
         self.total = float(self.tables.bin_total.max())  # 0 only for a black map
