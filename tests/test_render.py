@@ -532,6 +532,16 @@ def test_cli_render_end_to_end(assets: Path, tmp_path: Path, capsys) -> None:
     np.testing.assert_array_equal(pixels, expected)
 
 
+def test_cli_affinity_override_on_an_emitting_scene_takes_the_mis_base(assets: Path, tmp_path: Path) -> None:
+    # The file names another sampler and no base: --sampler affinity gets the base an emitting
+    # scene defaults to (mis), not env (which misses the lamp's light and is refused).
+    scene_file = write_scene(assets, edit('name = "affinity"\nbase = "mis"\n', 'name = "cosine"\n'), name="cosine-lamp.toml")
+    out = tmp_path / "o.exr"
+    assert main(["render", str(scene_file), "--out", str(out), "--sampler", "affinity", "--rays", "2"]) == 0
+    header = read_exr_header(out)
+    assert header["torch_affinity.sampler"] == "affinity" and header["torch_affinity.base"] == "mis"
+
+
 def test_cli_sampler_override_is_exact_under_a_constant_map(assets: Path, tmp_path: Path) -> None:
     write_exr(tmp_path / "white.exr", {"RGB": np.full((4, 8, 3), 2.0, np.float32)})
     quad(50.0).export(tmp_path / "ground.ply")

@@ -317,7 +317,7 @@ def load_scene_file(path: str | os.PathLike) -> SceneDescription:
     scene, albedo, mesh_files = _load_meshes(path, data.get("mesh", []))
     if scene is not None and scene.emissive:
         given = data.get("sampler", {})
-        if sampler.name == "affinity" and "base" not in given:
+        if "base" not in given:  # (also for another sampler: render --sampler affinity then takes it)
             sampler = dataclasses.replace(sampler, base="mis")  # the env base alone misses the emitters' light
     return SceneDescription(path, env, scene, albedo, camera, sampler, env_file, mesh_files)
 
