@@ -210,11 +210,16 @@ def test_changed_noisy_budgets_remove_outdated_files(tmp_path: Path, assets: Pat
 
 
 def test_generate_failure_writes_nothing(tmp_path: Path, assets: Path, capsys) -> None:
-    for name in ("black.exr", "ground.ply", "lamp.ply"):
+    for name in ("black.exr", "sky.exr", "ground.ply", "lamp.ply"):
         (tmp_path / name).write_bytes((assets / name).read_bytes())
-    scene_file(tmp_path, "a.toml", env="black.exr", lamp="[1, 1, 1]", sampler='name = "env"')  # refused at render time
-    jobs, out = jobs_file(tmp_path, "a.toml"), tmp_path / "data"
-    fails(["generate", str(jobs), "--out", str(out), "--no-progress", "--noisy", "1", "--target", "2"], capsys, "emitting meshes")
+    # A good job first, then one whose sampler is biased for its scene: refused before any render,
+    # naming the file and its sampler.
+    scene_file(tmp_path, "good.toml")
+    scene_file(tmp_path, "a.toml", env="black.exr", lamp="[1, 1, 1]", sampler='name = "env"')
+    jobs, out = tmp_path / "jobs.json", tmp_path / "data"
+    jobs.write_text(json.dumps({"job": [{"scene": "good.toml", "name": "g"}, {"scene": "a.toml", "name": "s"}]}))
+    fails(["generate", str(jobs), "--out", str(out), "--no-progress", "--noisy", "1", "--target", "2"], capsys,
+          "emitting meshes", "a.toml: [sampler] name = 'env'")
     assert not out.exists()
 
 

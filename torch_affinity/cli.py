@@ -33,6 +33,7 @@ from .validation import (
     check_int,
     check_max_candidates,
     check_ray_epsilon,
+    check_scene_and_sampler,
     check_seed,
     check_threads,
 )
@@ -378,8 +379,14 @@ def _run_render(args: argparse.Namespace) -> int:
     settings = dataclasses.replace(description.sampler, **{k: v for k, v in overrides.items() if v is not None})
     if args.base is not None and settings.name != "affinity":
         raise ValueError(f"--base does not apply to the sampler {settings.name!r} (only to affinity)")
+    sampler = settings.build(description.env)
+    try:
+        check_scene_and_sampler(description.scene, sampler)
+    except ValueError as err:
+        base = f" with base {settings.base!r}" if settings.name == "affinity" else ""
+        raise ValueError(f"{args.scene}: sampler {settings.name!r}{base}: {err}") from None
     image = render(
-        description.scene, description.env, description.camera, settings.build(description.env), settings.rays,
+        description.scene, description.env, description.camera, sampler, settings.rays,
         description.albedo, seed=settings.seed, budget=settings.budget,
     )
     if exposure is None:

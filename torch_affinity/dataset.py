@@ -244,13 +244,14 @@ load_scene_cached.cache_clear = _load_scene_version.cache_clear  # type: ignore[
 def build_items(jobs: Sequence[Job], noisy_rays: Sequence[int], target_rays: int, seed: int) -> list[Item]:
     """Validate the jobs and list every item, in job order (views, then noisy budgets, then the target).
 
-    Every scene file is loaded (cached) so that a bad scene file or view fails before anything is rendered.
+    Every scene file is loaded (cached) and its sampler checked against its meshes, so that a bad
+    scene file, view or sampler fails before anything is rendered.
 
     Raises:
         ValueError: bad budgets, names, duplicate scene or view names, or a bad view camera.
         FileNotFoundError: a missing scene file (or a file it names).
     """
-    from .validation import MAX_RAYS, check_int, check_seed
+    from .validation import MAX_RAYS, check_int, check_scene_and_sampler, check_seed
 
     noisy = [check_int("noisy rays", r, maximum=MAX_RAYS, positive=True) for r in noisy_rays]
     if not noisy:
@@ -275,6 +276,10 @@ def build_items(jobs: Sequence[Job], noisy_rays: Sequence[int], target_rays: int
         scene_names[scene_name] = scene_file
         inputs = input_digest(scene_file)
         description = _load_scene_version(scene_file, inputs)
+        try:  # a sampler biased for the scene (an emitting mesh) fails here, not after earlier jobs' renders
+            check_scene_and_sampler(description.scene, description.sampler.build(description.env))
+        except ValueError as err:
+            raise ValueError(f"{scene_file}: [sampler] name = {description.sampler.name!r}, base = {description.sampler.base!r}: {err}") from None
         views = list(job.views) or [View("default")]
         seen: set[str] = set()
         for view in views:
