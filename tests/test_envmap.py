@@ -432,3 +432,9 @@ def test_is_black() -> None:
     rgb[H - 1, W - 1, 2] = 1e-30
     assert not EnvironmentMap(rgb).is_black
     assert EnvironmentMap(-torch.zeros(H, W, 3)).is_black  # negative zero is zero, not negative
+
+
+@pytest.mark.parametrize("angle", ["90", None, True, float("nan")])
+def test_a_map_rotation_must_be_a_finite_number(angle) -> None:
+    with pytest.raises(ValueError, match="map rotation must be"):
+        rotation_to_world("z", angle)

@@ -60,6 +60,9 @@ def rotation_to_world(up: str = "z", rotate_deg: float = 0.0) -> torch.Tensor:
     Raises:
         ValueError: for an unknown ``up`` or a non-finite angle.
     """
+    if isinstance(rotate_deg, (bool, str, bytes)) or not hasattr(rotate_deg, "__float__"):
+        raise ValueError(f"map rotation must be a number of degrees, got {rotate_deg!r}")
+    rotate_deg = float(rotate_deg)
     if not math.isfinite(rotate_deg):
         raise ValueError(f"map rotation must be finite, got {rotate_deg} degrees")
     c, s = math.cos(math.radians(rotate_deg)), math.sin(math.radians(rotate_deg))
