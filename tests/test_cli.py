@@ -353,6 +353,11 @@ def test_bad_input(example: Path, tmp_path: Path, capsys, name: str, old_output:
         assert os.listdir(outdir) == []
 
 
+def test_the_native_engine_with_a_two_ray_sampler_is_refused_in_the_commands_terms(example: Path, tmp_path: Path, capsys) -> None:
+    assert main([*gather_args(example, tmp_path / "o.npz", sampler="mis-power"), "--engine", "native"]) == 1
+    assert "--engine native cannot run --sampler mis-power" in capsys.readouterr().err and not os.listdir(tmp_path)
+
+
 def test_out_naming_the_points_file_is_refused(example: Path, tmp_path: Path, capsys) -> None:
     points = tmp_path / "points.npz"
     points.write_bytes((example / "points.npz").read_bytes())

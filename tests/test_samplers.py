@@ -716,15 +716,6 @@ def test_sequence_deterministic_per_seed_and_differs_across_seeds(kind: str) -> 
             assert abs(float(r)) < 5 / math.sqrt(a.numel())
 
 
-def test_seeds_below_2_to_the_32_keep_their_streams() -> None:
-    # The keys of this release's seeds below 2^32 are those of the releases before it.
-    from torch_affinity.sequences import hash32, stream_key
-
-    for seed in (0, 1, 12345, 2**32 - 1):
-        for stream, dim in ((0, 0), (1, 1), (9, 0)):
-            assert stream_key(seed, stream, dim) == hash32((seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D) & 0xFFFFFFFF)
-
-
 @pytest.mark.parametrize("kind", list(SEQUENCES))
 def test_sequence_point_results_independent_of_batch(kind: str) -> None:
     seq = SEQUENCES[kind](3, seed=9)
@@ -764,15 +755,18 @@ def test_halton_unshifted_values_are_radical_inverses() -> None:
 
 def test_stream_keys_are_the_tensor_hash_of_their_index() -> None:
     """``stream_key`` hashes in Python integers what ``hash32`` hashes in int64 tensors (seeds
-    of any size and sign, every stream and dimension), and its known values do not move."""
+    of any size and sign, every stream and dimension; a seed's bits above the 32nd add a hash of
+    their own, so seeds below 2^32 keep the keys of earlier releases), and its known values do
+    not move."""
     from torch_affinity.sequences import _MASK32, hash32, stream_key
 
     gen = torch.Generator().manual_seed(0)
-    seeds = torch.randint(-(2**40), 2**40, (300,), generator=gen).tolist() + [0, 1, -1, 2**31 - 1, 2**62]
+    seeds = torch.randint(-(2**40), 2**40, (300,), generator=gen).tolist() + [0, 1, -1, 2**31 - 1, 2**32 - 1, 2**62]
     for seed in seeds:
+        high = int(hash32(torch.tensor((seed >> 32) * 0x27D4EB2F & _MASK32))) if seed >> 32 > 0 else 0
         for stream in range(9):
             for dim in range(3):
-                index = (seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D) & _MASK32
+                index = (seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D + high) & _MASK32
                 assert stream_key(seed, stream, dim) == int(hash32(torch.tensor(index))), (seed, stream, dim)
     assert [stream_key(0, 0, 0), stream_key(1, 0, 1), stream_key(7, 8, 0), stream_key(123456789, 1, 1)] == [0, 789638696, 972738599, 846943751]
 

@@ -245,6 +245,8 @@ def _check_gather_options(args: argparse.Namespace) -> None:
         _refuse_unused(args, {"mis_fraction": "--mis-fraction"}, "without a mixture (--sampler mis or product-mis, or that --base)")
     elif args.mis_fraction is not None:
         check_float("--mis-fraction", args.mis_fraction, 0.0, 1.0, low_open=True, high_open=True)
+    if args.engine == "native" and args.sampler == "mis-power":
+        raise ValueError("--engine native cannot run --sampler mis-power (two rays a candidate): use --engine torch")
     _check_output("--out", args.out, ".npz")
     _refuse_overwriting_inputs("--out", args.out, {"--points": args.points})
 

@@ -49,7 +49,7 @@ def stream_key(seed: int, stream: int, dim: int) -> int:
     that differ only there (``s`` and ``s + 2^32``) get different streams."""
     x = seed * 0x9E3779B1 + stream * 0x85EBCA77 + dim * 0xC2B2AE3D
     high = seed >> 32
-    if high:
+    if high > 0:
         x += hash32((high * 0x27D4EB2F) & _MASK32)  # (a bijection of the 31 high bits)
     return hash32(x & _MASK32)
 
