@@ -133,6 +133,29 @@ def test_gather_overwrites_existing_output(example: Path, tmp_path: Path) -> Non
     assert sorted(os.listdir(tmp_path)) == ["o.npz"]
 
 
+def test_an_output_is_replaced_on_a_file_system_without_hard_links(example: Path, tmp_path: Path, monkeypatch, capsys) -> None:
+    import shutil
+
+    import torch_affinity.cli as cli
+
+    def no_links(src, dst):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(cli.os, "link", no_links)  # (FAT, some network mounts)
+    out = tmp_path / "o.npz"
+    out.write_bytes(b"old")
+    assert main(gather_args(example, out)) == 0
+    check_output(load(out), 16)
+    assert sorted(os.listdir(tmp_path)) == ["o.npz"]
+    # Nor a copy: the error names the output, never a temporary, and the old file stays.
+    monkeypatch.setattr(shutil, "copy2", no_links)
+    out.write_bytes(b"old")
+    assert main(gather_args(example, out)) == 1
+    err = capsys.readouterr().err
+    assert f"cannot write {out}" in err and ".bak" not in err and "stage" not in err
+    assert out.read_bytes() == b"old" and sorted(os.listdir(tmp_path)) == ["o.npz"]
+
+
 def test_example_other_scene(tmp_path: Path) -> None:
     d = tmp_path / "room"
     assert main(["example", str(d), "--scene", "open_sky", "--points-per-side", "2"]) == 0

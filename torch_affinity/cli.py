@@ -13,6 +13,7 @@ import atexit
 import contextlib
 import os
 import secrets
+import shutil
 import sys
 
 import numpy as np
@@ -62,7 +63,8 @@ def _set_mode(path: str) -> None:
 def commit_outputs(staged: list[tuple[str, str]]) -> None:
     """Rename every ``(temporary, target)`` pair into place, all or none.
 
-    Existing targets are kept as hard-linked backups until every rename succeeded; on a failure
+    Existing targets are kept as hard-linked backups (copies where the file system has no hard
+    links) until every rename succeeded; on a failure
     the replaced targets are restored (or removed if they did not exist) and the temporaries
     deleted. ``OSError`` messages name the target, never a temporary.
     """
@@ -72,7 +74,15 @@ def commit_outputs(staged: list[tuple[str, str]]) -> None:
         for _, target in staged:
             if os.path.isfile(target):
                 backup = _staging_path(target) + ".bak"
-                os.link(target, backup)
+                try:
+                    os.link(target, backup)
+                except OSError:  # a file system without hard links (FAT, some network mounts): a copy
+                    try:
+                        shutil.copy2(target, backup)
+                    except OSError as err:
+                        with contextlib.suppress(OSError):
+                            os.remove(backup)
+                        raise OSError(f"cannot write {target}: {err.strerror or err}") from None
                 backups[target] = backup
         for tmp, target in staged:
             try:
