@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 import trimesh
 
@@ -26,3 +27,29 @@ def test_predicted_budget_is_unbiased_and_hits_its_target() -> None:
     assert bool((r.candidates > N).all())  # the budget grew to make up for rejection
     mean_traced = r.traced.double().mean().item()
     assert 0.6 * N < mean_traced < 1.6 * N, mean_traced
+
+
+@pytest.mark.parametrize("engine", ["native", "torch"])
+def test_a_share_pilots_rays_are_not_counted_in_the_predicted_rate(engine: str) -> None:
+    # Under a constant map half of an environment sampler's candidates fall below the horizon
+    # (counted, not traced): 64 traced rays take about 128 candidates, with or without a share
+    # pilot, whose 16 rays a point are traced on top (before, they entered the rate: 104
+    # candidates and 60 of their own rays).
+    env = ta.EnvironmentMap.constant(1.0, 16)
+    P = 256
+    pos, nrm = torch.zeros(P, 3), torch.tensor([[0.0, 0.0, 1.0]]).expand(P, 3)
+    for share in ("none", "pilot"):
+        r = ta.gather_irradiance(None, pos, nrm, ta.AffinitySampler(ta.EnvironmentSampler(env), share=share), 64, budget="predicted", seed=0, engine=engine)
+        own = r.traced - (0 if r.pilot_traced is None else r.pilot_traced)
+        assert (r.pilot_traced is None) == (share == "none")
+        assert 120 < r.candidates.double().mean() < 136 and 60 < own.double().mean() < 68, (share, r.candidates.double().mean(), own.double().mean())
+
+
+def test_the_predicted_budget_caps_each_point_at_its_own_budget() -> None:
+    # Points facing a black lower hemisphere never trace: each stops at 64 x its own budget
+    # (as with "traced"), not at 64 x the largest budget of the gather.
+    rgb = torch.zeros(16, 32, 3)
+    rgb[:8] = 1.0
+    nrm = torch.tensor([[0.0, 0, -1], [0, 0, 1], [0, 0, -1]])
+    r = ta.gather_irradiance(None, torch.zeros(3, 3), nrm, ta.EnvironmentSampler(ta.EnvironmentMap(rgb)), torch.tensor([100, 10000, 100]), budget="predicted")
+    assert r.candidates[0] == r.candidates[2] == 6400 and r.traced[0] == 0

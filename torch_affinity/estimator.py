@@ -51,6 +51,8 @@ class GatherResult:
             candidate for multi-ray estimators).
         candidates: (P,) int64 candidates drawn.
         seconds: wall time of the whole gather call (compilation and pilot passes included).
+        pilot_traced: (P,) int64 the rays of a ``share="pilot"`` sampler's pilot, counted in
+            ``traced`` too (``None`` without one).
     """
 
     irradiance: torch.Tensor
@@ -58,6 +60,7 @@ class GatherResult:
     traced: torch.Tensor
     candidates: torch.Tensor
     seconds: float
+    pilot_traced: torch.Tensor | None = None
 
 
 def _shifted_sums(values: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

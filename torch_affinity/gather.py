@@ -24,7 +24,6 @@ from .scene import DEFAULT_RAY_EPSILON, Scene, offset_origins
 from .spatial import share_weights, spatial_order
 from .torch_engine import gather_rounds, gather_tiles
 from .validation import (
-    MAX_RAYS,
     candidate_caps,
     check_choice,
     check_int,
@@ -167,10 +166,10 @@ def gather_irradiance(
     )
     if budget == "predicted":
         pilot = gather_irradiance(scene, positions, normals, sampler, goal, **{**options, "seed": seed ^ PILOT_SEED})
-        rate = (pilot.traced + 1).to(torch.float64) / (pilot.candidates + 2).to(torch.float64)  # Laplace-smoothed
+        own = pilot.traced if pilot.pilot_traced is None else pilot.traced - pilot.pilot_traced  # (a share pilot's rays are not its candidates')
+        rate = (own + 1).to(torch.float64) / (pilot.candidates + 2).to(torch.float64)  # Laplace-smoothed
         main = torch.ceil(goal.to(torch.float64) / rate).to(torch.int64)
-        most = min(max_candidates or 64 * int(goal.max()), MAX_RAYS) if P else 1
-        main = torch.minimum(torch.maximum(main, goal), torch.full_like(goal, most)) if P else goal
+        main = torch.minimum(torch.maximum(main, goal), cap) if P else goal  # (each point's own cap, as for "traced")
         result = gather_irradiance(scene, positions, normals, sampler, main, **options)
         result.seconds = time.perf_counter() - start_time
         return result
@@ -188,7 +187,7 @@ def gather_irradiance(
         inverse = torch.empty_like(order)
         inverse.index_copy_(0, order, torch.arange(P))
         back = [t.index_select(0, inverse) for t in (result.irradiance, result.variance, result.traced, result.candidates)]
-        result = GatherResult(*back, 0.0)
+        result = GatherResult(*back, 0.0, None if result.pilot_traced is None else result.pilot_traced.index_select(0, inverse))
     else:
         uniform = None if isinstance(rays, torch.Tensor) else int(rays)
         result = _gather_ordered(
@@ -219,7 +218,8 @@ def _gather_ordered(
                 group_size=group_size, progress=bar.update, share_weight=share_weight, ids=ids,
             )
         mean, var = Moments.from_sums(sums.count, sums.shift, sums.sum1, sums.sum2).mean_and_variance()
-        result = GatherResult(mean, var, torch.from_numpy(sums.traced), torch.from_numpy(sums.count), 0.0)
+        pilot = None if sums.pilot is None else torch.from_numpy(sums.pilot)
+        result = GatherResult(mean, var, torch.from_numpy(sums.traced), torch.from_numpy(sums.count), 0.0, pilot)
     elif isinstance(sampler, AffinitySampler) or traced_budget or uniform is None:
         if sampler.rays_per_candidate != 1:
             raise ValueError(f"budget {budget!r} (and per-point budgets) need a sampler with one ray per candidate, not mis-power")

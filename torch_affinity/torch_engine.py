@@ -184,6 +184,7 @@ def gather_rounds(
         free = unoccludable(scene, origins, normals) if settles_free else None
         moments = Moments(P)
         traced = torch.zeros(P, dtype=torch.int64)
+        pilot_rays = torch.zeros(P, dtype=torch.int64) if getattr(rule, "pilot", 0) and share else None
         j = torch.arange(K)
         total = int(target.sum())  # candidates, or traced rays to reach
         with progress_bar(total, "candidate" if budget == "candidates" else "ray", progress and total > PROGRESS_CANDIDATES) as bar:
@@ -249,5 +250,7 @@ def gather_rounds(
                     active = active[still]
                     bar.update(int(counted.sum()) if budget == "candidates" else int(counts.sum()))
                 traced[rows] = n_traced + pilot_traced  # the pilot's rays were traced too
+                if pilot_rays is not None:
+                    pilot_rays[rows] = pilot_traced
         mean, var = moments.mean_and_variance()
-        return GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time)
+        return GatherResult(mean, var, traced, moments.count, time.perf_counter() - start_time, pilot_rays)

@@ -399,6 +399,7 @@ class NativeSums:
     sum1: np.ndarray  # (P, 3) float64 sums of (value - shift)
     sum2: np.ndarray  # (P, 3) float64 sums of (value - shift)^2
     traced: np.ndarray  # (P,) int64
+    pilot: np.ndarray | None = None  # (P,) int64 the share pilot's rays (counted in traced too), if any
 
     @classmethod
     def zeros(cls, P: int) -> NativeSums:
@@ -410,6 +411,7 @@ def _with_pilot_rays(sums: NativeSums, pilot_traced: np.ndarray | None) -> Nativ
     """The sums with the pilot's traced rays counted in ``traced`` (they were traced for the gather)."""
     if pilot_traced is not None:
         sums.traced += pilot_traced
+        sums.pilot = pilot_traced
     return sums
 
 
