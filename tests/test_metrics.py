@@ -382,3 +382,12 @@ def test_relative_luminance_errors_known_values() -> None:
     torch.testing.assert_close(err, torch.tensor([0.25 / 1.25, 0.01 / 0.25], dtype=torch.float64), rtol=1e-12, atol=0)
     with pytest.raises(ValueError, match="3"):
         relative_luminance_errors(est[:, :2], ref[:, :2])
+
+
+def test_relative_luminance_errors_of_a_black_reference_are_finite() -> None:
+    from torch_affinity.metrics import relative_luminance_errors
+
+    black = torch.zeros(4, 3)
+    assert torch.equal(relative_luminance_errors(black, black), torch.zeros(4, dtype=torch.float64))
+    err = relative_luminance_errors(torch.ones(4, 3), black)  # no scale: the squared difference
+    torch.testing.assert_close(err, torch.ones(4, dtype=torch.float64))

@@ -11,7 +11,8 @@ Two baselines to measure a sampler's noise against (with :mod:`torch_affinity.me
 
 Both are **linear in the noisy image**: their weights depend on the feature buffers and the
 pixel positions only, never on the noisy values. Each output pixel is therefore a fixed convex
-combination of input pixels, ``out = W noisy`` with non-negative rows of ``W`` summing to 1, so
+combination of input pixels (but near the border of a ``"constant"`` (zero-padded) Gaussian
+blur, whose padding takes part of the weight), ``out = W noisy`` with non-negative rows of ``W`` summing to 1, so
 ``E[out] = W E[noisy]``: the noise introduces no bias (no firefly-dependent weights), and the
 only bias is the blur of the true signal inside the averaging window. The joint bilateral
 filter cannot see what the features do not show: a shadow edge or a lighting gradient on a
@@ -94,7 +95,9 @@ def gaussian_blur(
         sigma: Standard deviation in pixels (both axes), positive.
         kernel_size: Window size in pixels, a positive odd integer; default
             ``2 ceil(3 sigma) + 1``.
-        border_type: ``"reflect"``, ``"replicate"``, ``"constant"`` or ``"circular"``.
+        border_type: ``"reflect"``, ``"replicate"``, ``"constant"`` or ``"circular"``
+            (``"constant"`` pads with zeros, which count in the average: pixels within the
+            kernel's reach of the border are darkened, and their weights no longer sum to 1).
 
     Returns:
         The blurred image, with the shape, dtype and device of ``noisy``.

@@ -205,7 +205,8 @@ def relative_luminance_errors(estimate: torch.Tensor, reference: torch.Tensor, d
 
     ``(lum(est) - lum(ref))^2 / (lum(ref)^2 + dark * mean(lum(ref)^2))``: the benchmarks' relative
     MSE (its mean) of irradiance estimates at shading points or pixels; the ``dark`` term keeps
-    points in full shadow (reference 0) from dividing by zero.
+    points in full shadow (reference 0) from dividing by zero (a reference black everywhere has
+    no scale: see :func:`relative_scale`).
 
     Args:
         estimate, reference: (..., 3) float RGB of the same shape.
@@ -228,9 +229,13 @@ def relative_luminance_errors(estimate: torch.Tensor, reference: torch.Tensor, d
 def relative_scale(reference_luminance: torch.Tensor, dark: float = 1e-2) -> torch.Tensor:
     """The denominator (...) float64 of :func:`relative_luminance_errors` for reference luminances
     (...): ``lum^2 + dark * mean(lum^2)`` (to put other squared quantities, such as variances,
-    on the same relative scale)."""
+    on the same relative scale); 1 for a reference that is black everywhere, which has no scale
+    (the errors are then the squared differences themselves, 0 for a black estimate)."""
     r = reference_luminance.to(_F64)
-    return r * r + dark * float((r * r).mean())
+    mean_square = float((r * r).mean()) if r.numel() else 0.0
+    if mean_square == 0.0:
+        return torch.ones_like(r)
+    return r * r + dark * mean_square
 
 
 def _peaks(t_ref: torch.Tensor, kind: str, peak: float | None) -> list[float]:
