@@ -554,7 +554,7 @@ def test_the_compiled_azimuth_turn_matches_libm() -> None:
 
 def test_cli_engine_option(tmp_path, capsys) -> None:
     """``gather --engine torch`` and the default native engine write the same counts, and the
-    option reaches the gather (the native engine refuses mis-power)."""
+    option is read (the native engine refuses mis-power, in the command's terms)."""
     from torch_affinity.cli import main
 
     assert main(["example", str(tmp_path / "demo"), "--points-per-side", "4"]) == 0
@@ -568,7 +568,7 @@ def test_cli_engine_option(tmp_path, capsys) -> None:
         outs[engine] = np.load(out)
     assert np.array_equal(outs["native"]["traced"], outs["torch"]["traced"])
     cli_fails(["gather", "--env", str(demo / "env.exr"), "--points", str(demo / "points.npz"), "--sampler", "mis-power", "--rays", "4",
-               "--engine", "native", "--out", str(tmp_path / "p.npz")], capsys, "native engine cannot run PowerMISSampler")
+               "--engine", "native", "--out", str(tmp_path / "p.npz")], capsys, "--engine native cannot run --sampler mis-power")
     np.testing.assert_allclose(outs["native"]["irradiance"], outs["torch"]["irradiance"], rtol=RTOL, atol=0)
 
 

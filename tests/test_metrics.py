@@ -365,8 +365,9 @@ def test_denoisers_reject_bad_input() -> None:
         joint_bilateral(clean, normal, neg)
     with pytest.raises(ValueError, match="kernel_size must be a positive odd integer"):
         joint_bilateral(clean, normal, albedo, kernel_size=4)
-    with pytest.raises(ValueError, match="sigma_normal must be a positive finite number"):
-        joint_bilateral(clean, normal, albedo, sigma_normal=0.0)
+    for tiny in (0.0, 1e-40):  # (1e-40: the float32 guide normal / sigma overflows, every weight NaN)
+        with pytest.raises(ValueError, match="sigma_normal must be a finite number above 1e-30"):
+            joint_bilateral(clean, normal, albedo, sigma_normal=tiny)
     with pytest.raises(ValueError, match="sigma must be a positive finite number"):
         gaussian_blur(clean, sigma=float("nan"))
     with pytest.raises(ValueError, match="unknown border_type"):

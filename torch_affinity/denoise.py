@@ -57,10 +57,16 @@ def _work_dtype(dtype: torch.dtype) -> torch.dtype:
     return dtype if dtype in (torch.float32, torch.float64) else torch.float32
 
 
-def _positive(value: float, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+def _positive(value: float, name: str, least: float = 0.0) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > least):
+        what = f"a finite number above {least:g}" if least else "a positive finite number"
+        raise ValueError(f"{name} must be {what}, got {value!r}")
     return float(value)
+
+
+MIN_FEATURE_SIGMA = 1e-30
+"""Smallest ``sigma_normal`` / ``sigma_albedo``: the guide ``feature / sigma`` is float32, and
+differences of up to 2 over a smaller scale overflow it (every weight then NaN)."""
 
 
 def _kernel(kernel_size: int | None, sigma_space: float) -> int:
@@ -205,8 +211,8 @@ def joint_bilateral(
         first = tuple(int(i) for i in torch.nonzero(albedo < 0)[0])
         raise ValueError(f"albedo must be non-negative; {float(albedo[first])} at index {first}")
     sigma_space = _positive(sigma_space, "sigma_space")
-    sigma_normal = _positive(sigma_normal, "sigma_normal")
-    sigma_albedo = _positive(sigma_albedo, "sigma_albedo")
+    sigma_normal = _positive(sigma_normal, "sigma_normal", MIN_FEATURE_SIGMA)
+    sigma_albedo = _positive(sigma_albedo, "sigma_albedo", MIN_FEATURE_SIGMA)
     eps = _positive(eps, "eps")
     k = _kernel(kernel_size, sigma_space)
     border_type = _border(border_type)
