@@ -240,3 +240,41 @@ def test_a_manifest_entry_without_a_usable_path_is_not_an_entry(tmp_path: Path) 
     for items in ([{"path": None}], [{"path": 1}, {"path": "zzz"}], [{"path": ""}, "x", {"path": ["a"]}]):
         (tmp_path / "manifest.json").write_text(json.dumps({"version": 1, "base_seed": 0, "items": items}))
         assert dataset._previous_entries(tmp_path) == ({"zzz": {"path": "zzz"}} if {"path": "zzz"} in items else {})
+
+
+def test_a_gltf_meshs_external_buffers_are_inputs(tmp_path: Path) -> None:
+    # A .gltf's vertices live in a .bin beside it: changing it changes the inputs' digest (the
+    # items are rendered again, and the scene cache does not serve the old mesh).
+    from torch_affinity.dataset import input_digest
+
+    files = trimesh.exchange.gltf.export_gltf(trimesh.Scene([trimesh.creation.box(extents=[1.0] * 3)]))
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+    buffers = [name for name in files if name.endswith(".bin")]
+    assert buffers  # (the export keeps its buffers external)
+    write_exr(tmp_path / "sky.exr", {"RGB": np.ones((4, 8, 3), np.float32)})
+    (tmp_path / "s.toml").write_text(SCENE_TOML.replace("scene.glb", "model.gltf").format(sampler="mis"))
+    before = input_digest(tmp_path / "s.toml")
+    data = bytearray((tmp_path / buffers[0]).read_bytes())
+    data[0] ^= 1
+    (tmp_path / buffers[0]).write_bytes(bytes(data))
+    assert input_digest(tmp_path / "s.toml") != before
+
+
+def test_only_this_datasets_temporaries_are_removed(assets: Path, tmp_path: Path) -> None:
+    # A file that looks like a temporary but is not beside one of the dataset's items (a user's,
+    # or another writer's in progress) is left alone; the dataset's own are removed.
+    out = tmp_path / "out"
+    (out / "other").mkdir(parents=True)
+    (out / "other" / ".picture.exr.tmp-1.exr").write_bytes(b"someone else's")
+    (out / "b" / "top").mkdir(parents=True)
+    (out / "b" / "top" / ".target.exr.tmp-7-ab.exr").write_bytes(b"an interrupted write of ours")
+    generate_dataset([make_jobs(assets)[1]], out, noisy_rays=NOISY, target_rays=TARGET, seed=7, progress=False)
+    assert (out / "other" / ".picture.exr.tmp-1.exr").read_bytes() == b"someone else's"
+    assert not (out / "b" / "top" / ".target.exr.tmp-7-ab.exr").exists()
+
+
+def test_a_scene_named_like_the_manifest_is_refused(assets: Path, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="'manifest.json' is the dataset's manifest file"):
+        generate_dataset([Job(assets / "a.toml", [View("v")], name="manifest.json")], tmp_path / "out", noisy_rays=NOISY, target_rays=TARGET, progress=False)
+    assert not (tmp_path / "out").exists()

@@ -52,6 +52,7 @@ import hashlib
 import json
 import os
 import re
+import urllib.parse
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -201,9 +202,10 @@ def _camera_from_dict(data: dict[str, Any]) -> PinholeCamera:
 def input_digest(path: str | os.PathLike) -> str:
     """SHA-256 over the bytes of a scene file and of every file it references (map, meshes).
 
-    References are read from the file's ``environment.file`` and ``mesh[*].file`` keys; a file
-    that cannot be parsed or a missing reference is hashed as what is there (the loader then
-    reports the problem).
+    References are read from the file's ``environment.file`` and ``mesh[*].file`` keys, and a
+    ``.gltf`` mesh's own external buffers and images (its ``uri`` entries); a file that cannot be
+    parsed or a missing reference is hashed as what is there (the loader then reports the
+    problem).
     """
     import tomllib
 
@@ -224,7 +226,25 @@ def input_digest(path: str | os.PathLike) -> str:
         digest.update(b"\0" + str(name).encode())
         ref = path.parent / name if isinstance(name, str) and name else None
         digest.update(sha256_file(ref).encode() if ref is not None and ref.is_file() else b"missing")
+        if ref is not None and ref.suffix.lower() == ".gltf" and ref.is_file():
+            for uri in _gltf_uris(ref):  # (a changed .bin beside the .gltf is a changed mesh)
+                part = ref.parent / urllib.parse.unquote(uri)
+                digest.update(b"\0" + uri.encode() + (sha256_file(part).encode() if part.is_file() else b"missing"))
     return digest.hexdigest()
+
+
+def _gltf_uris(path: Path) -> list[str]:
+    """The external files (``uri`` of ``buffers`` and ``images``, not ``data:`` URIs) a ``.gltf``
+    file names; none if it cannot be read as JSON."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except (OSError, ValueError):
+        return []
+    if not isinstance(data, dict):
+        return []
+    entries = [e for key in ("buffers", "images") if isinstance(data.get(key), list) for e in data[key]]
+    return [e["uri"] for e in entries if isinstance(e, dict) and isinstance(e.get("uri"), str) and not e["uri"].startswith("data:")]
 
 
 @functools.lru_cache(maxsize=8)
@@ -270,6 +290,8 @@ def build_items(jobs: Sequence[Job], noisy_rays: Sequence[int], target_rays: int
         if not isinstance(job, Job):
             raise ValueError(f"jobs must be Job objects, got {type(job).__name__}")
         scene_name = _check_name("scene name", job.scene_name)
+        if scene_name == MANIFEST_NAME:  # (its directory would take the manifest's place)
+            raise ValueError(f"scene name {scene_name!r} is the dataset's manifest file; give the job another name")
         scene_file = str(Path(job.scene).resolve())
         if scene_name in scene_names:
             raise ValueError(f"scene name {scene_name!r} is used twice ({scene_names[scene_name]} and {scene_file}); give the jobs distinct names")
@@ -474,10 +496,12 @@ def write_json_atomic(path: str | os.PathLike, data: object) -> None:
     write_bytes_atomic(path, (json.dumps(data, indent=1, sort_keys=True) + "\n").encode("utf-8"))
 
 
-def _remove_temporaries(out_dir: Path) -> None:
-    """Remove temporary files of an interrupted run (EXR and manifest temporaries)."""
-    for pattern in ("**/.*.exr.tmp-*.exr", f".{MANIFEST_NAME}.tmp-*"):
-        for tmp in glob.glob(str(out_dir / pattern), recursive=True, include_hidden=True):
+def _remove_temporaries(out_dir: Path, items: Sequence[Item]) -> None:
+    """Remove temporary files of an interrupted run: those of this dataset's own items and of
+    its manifest, beside them (never another file under the directory, whoever wrote it)."""
+    patterns = {f".{MANIFEST_NAME}.tmp-*"} | {f"{glob.escape(os.path.dirname(i.path))}/.{glob.escape(os.path.basename(i.path))}.tmp-*" for i in items}
+    for pattern in sorted(patterns):
+        for tmp in glob.glob(str(out_dir / pattern), include_hidden=True):
             try:
                 os.remove(tmp)
             except FileNotFoundError:
@@ -564,7 +588,7 @@ def generate_dataset(
         raise ValueError(f"output directory is a file: {out}")
     existed = out.is_dir()
     if existed:
-        _remove_temporaries(out)
+        _remove_temporaries(out, items)
     previous = _previous_entries(out) if existed else {}
     done: dict[str, dict[str, Any]] = {}
     for item in items:
