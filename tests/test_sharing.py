@@ -318,3 +318,18 @@ def test_a_subdivided_scene_is_the_same_scene_with_dearer_rays() -> None:
             subdivided(plain, bad)
     with pytest.raises(ValueError, match="has no mesh"):
         subdivided(BuiltinScene("empty", [], plain.env, plain.positions, plain.normals), 10)
+
+
+def test_the_spatial_functions_check_their_points() -> None:
+    # (The compiled loops read P rows of both arrays: mismatched or bad inputs read out of bounds.)
+    from torch_affinity.spatial import share_weights, spatial_order
+
+    up = torch.tensor([[0.0, 0.0, 1.0]])
+    for positions, normals, message in ((torch.zeros(3, 3), up.repeat(2, 1), "differ in length"), (torch.zeros(3, 2), torch.zeros(3, 2), r"\(P, 3\)"),
+                                        (torch.full((3, 3), float("nan")), up.repeat(3, 1), "not finite")):
+        with pytest.raises(ValueError, match=message):
+            spatial_order(positions, normals)
+        with pytest.raises(ValueError, match=message):
+            share_weights(positions, normals, 4)
+    with pytest.raises(ValueError, match="share group size must be at least 1"):
+        share_weights(torch.zeros(3, 3), up.repeat(3, 1), 0)

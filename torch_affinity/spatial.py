@@ -17,8 +17,13 @@ POSITION_BITS = 16
 """Bits per axis of the quantised positions of the Morton code."""
 
 
-def _float64_rows(t: torch.Tensor) -> np.ndarray:
-    return np.ascontiguousarray(t.to(torch.float64).numpy())
+def _points(positions: torch.Tensor, normals: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """Checked (P, 3) float64 arrays of points and unit normals, as the gather checks them (the
+    compiled loops read ``P`` rows of both, and square the coordinates)."""
+    from .validation import check_points
+
+    p, n = check_points(positions, normals)
+    return np.ascontiguousarray(p.numpy()), np.ascontiguousarray(n.numpy())
 
 
 def spatial_order(positions: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
@@ -26,10 +31,14 @@ def spatial_order(positions: torch.Tensor, normals: torch.Tensor) -> torch.Tenso
     world normal) together, in Morton order of position within a class (positions quantised to
     16 bits per axis over the cube that bounds them): consecutive points are near each other and
     face about the same way. Deterministic (a stable sort of the keys, compiled:
-    :func:`torch_affinity.native.spatial.order_keys`)."""
+    :func:`torch_affinity.native.spatial.order_keys`).
+
+    Raises:
+        ValueError: points or normals that ``check_points`` refuses (shapes, non-finite values,
+            coordinates beyond ``MAX_COORDINATE``, zero normals)."""
     from .native.spatial import order_keys
 
-    keys = order_keys(_float64_rows(positions), _float64_rows(normals), NORMAL_CLASSES, POSITION_BITS)
+    keys = order_keys(*_points(positions, normals), NORMAL_CLASSES, POSITION_BITS)
     return torch.from_numpy(np.argsort(keys, kind="stable"))
 
 
@@ -39,7 +48,12 @@ def share_weights(positions: torch.Tensor, normals: torch.Tensor, size: int) -> 
     point's unit normal, ``n_g`` the group's mean unit normal (normalised), ``x_g`` its centroid and
     ``r_g^2`` its mean squared distance to it, so a point far from its group or facing away from it
     leans on its own rays; 0 in a group of one point (compiled:
-    :func:`torch_affinity.native.spatial.share_weights`)."""
-    from .native.spatial import share_weights as weights
+    :func:`torch_affinity.native.spatial.share_weights`).
 
-    return torch.from_numpy(weights(_float64_rows(positions), _float64_rows(normals), int(size)))
+    Raises:
+        ValueError: bad points (as :func:`spatial_order`) or a ``size`` below 1."""
+    from .native.spatial import share_weights as weights
+    from .validation import check_int
+
+    size = check_int("share group size", size, 1, 1 << 20)
+    return torch.from_numpy(weights(*_points(positions, normals), size))
