@@ -225,6 +225,17 @@ def test_the_command_ends_with_its_status_after_the_exit_handlers(subprocess_run
     assert r.stderr.startswith("error: ") and "missing.exr" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_a_report_that_cannot_be_written_is_an_error(example: Path, tmp_path: Path) -> None:
+    # stdout on a full disk (/dev/full): the lost report is said on stderr, with Python's own
+    # status for it (120), not a silent 0.
+    env = {**{k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}, "PYTHONPATH": str(REPO)}
+    with open("/dev/full", "w") as full:
+        r = subprocess.run([sys.executable, "-m", "torch_affinity", *gather_args(example, tmp_path / "o.npz", rays=4)],
+                           stdout=full, stderr=subprocess.PIPE, text=True, env=env, timeout=120)
+    assert r.returncode == 120 and "cannot write the standard output" in r.stderr, r.stderr
+
+
 def test_subprocess_help(subprocess_runs: dict) -> None:
     r = subprocess_runs["help"]
     assert r.returncode == 0, r.stderr

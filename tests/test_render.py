@@ -235,7 +235,7 @@ def test_render_rejects_bad_albedo_and_rays() -> None:
         render(scene, env, cam, CosineSampler(env), rays=4, albedo=np.array([[1.5, 0, 0]]))
     with pytest.raises(ValueError, match="rays"):
         render(scene, env, cam, CosineSampler(env), rays=0)
-    for rays in (torch.tensor([8]), torch.full((cam.height * cam.width,), 8)):
+    for rays in (torch.tensor([8]), torch.full((cam.height * cam.width,), 8), np.array([8])):
         with pytest.raises(ValueError, match="rays must be one number of candidates for every pixel"):
             render(scene, env, cam, CosineSampler(env), rays=rays)
     assert render(scene, env, cam, CosineSampler(env), rays=torch.tensor(2)).candidates.max() == 2  # (a 0-d tensor is a number)

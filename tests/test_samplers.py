@@ -931,6 +931,8 @@ def test_a_mixture_refuses_techniques_it_cannot_combine() -> None:
             mixture(ta.EnvironmentSampler(one), None)
         with pytest.raises(ValueError, match="first technique must draw one ray"):
             mixture(ta.PowerMISSampler(ta.EnvironmentSampler(one), ta.CosineSampler(one)), ta.CosineSampler(one))
+        with pytest.raises(ValueError, match="different environment maps"):  # (also inside a nested mixture)
+            mixture(ta.MixtureSampler(ta.EnvironmentSampler(one), ta.CosineSampler(one)), ta.CosineSampler(three))
         # Two maps of the same light are the same map.
         mixture(ta.EnvironmentSampler(one), ta.CosineSampler(ta.EnvironmentMap.constant(1.0, 8)))
 

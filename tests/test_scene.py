@@ -343,8 +343,12 @@ def test_what_is_not_a_mesh_is_named() -> None:
         Scene.from_trimesh([a, "x"])
     with pytest.raises(ValueError, match="occluder radiance must be numbers"):
         Scene.from_trimesh([a, b], radiance=["a", "b", "c", "d", "e", "f"])
-    with pytest.raises(ValueError, match="mesh_ids must number the meshes from 0, below the 320 faces"):
+    with pytest.raises(ValueError, match=r"mesh_ids must number the meshes from 0, below 320 \(the faces"):
         Scene(a.vertices, a.faces, mesh_ids=np.full(len(a.faces), 10**12))  # (not a 10 TiB radiance table)
+    # More meshes than faces (some of them empty) with a radiance row each are fine.
+    ids = np.zeros(len(a.faces), np.int64)
+    ids[-1] = 400
+    assert Scene(a.vertices, a.faces, mesh_ids=ids, radiance=np.zeros((401, 3))).emissive is False
 
 
 def test_file_negative_radiance(tmp_path) -> None:

@@ -517,12 +517,20 @@ def run() -> None:
     A finished command has written and closed every file, so the process skips the interpreter's
     own teardown (freeing its modules: about 0.6 s with torch's, a fifth of a small gather's
     whole call): the exit handlers still run (``atexit``), the standard streams are flushed, and
-    the process ends with :func:`main`'s status. A command that raises (``--help``, bad usage)
-    exits the usual way.
+    the process ends with :func:`main`'s status (120, as Python's own exit gives, if stdout could
+    not be written, a closed pipe aside). A command that raises (``--help``, bad usage) exits the
+    usual way.
     """
     status = main()
     atexit._run_exitfuncs()
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(OSError, ValueError):  # a closed pipe or stream: nothing more to say
-            stream.flush()
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:  # the reader left (| head): nothing more to say
+        pass
+    except (OSError, ValueError) as err:  # (a full disk): the report was lost, as Python's own exit would say
+        with contextlib.suppress(OSError, ValueError):
+            print(f"error: cannot write the standard output: {err}", file=sys.stderr)
+        status = status or 120
+    with contextlib.suppress(OSError, ValueError):
+        sys.stderr.flush()
     os._exit(status)

@@ -129,7 +129,7 @@ def render(
     if not isinstance(camera, PinholeCamera):
         raise ValueError(f"camera must be a PinholeCamera, got {type(camera).__name__}")
     check_scene_and_sampler(scene, sampler)
-    if isinstance(rays, torch.Tensor) and rays.ndim > 0:  # (which pixels reflect is known only inside)
+    if isinstance(rays, (torch.Tensor, np.ndarray)) and rays.ndim > 0:  # (which pixels reflect is known only inside)
         raise ValueError(f"rays must be one number of candidates for every pixel, got a tensor of shape {tuple(rays.shape)}")
     rays = check_rays(rays, 1)
     check_seed(seed)

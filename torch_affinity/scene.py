@@ -123,7 +123,7 @@ def surface_offsets(scene: Scene, positions: np.ndarray, normals: np.ndarray, of
     for sign in (1.0, -1.0):
         prim, distance = scene.closest_hits(origins, (sign * normals[probe]).astype(np.float32), native)
         hit = np.flatnonzero(prim >= 0)
-        error = scene.triangle_errors[prim[hit]]
+        error = triangle_errors(scene.vertices, scene.faces[prim[hit]])
         under = distance[hit] <= np.maximum(error, offsets[probe[hit]])  # the point's own surface
         at = probe[hit[under]]
         need[at] = np.maximum(need[at], error[under])
@@ -224,8 +224,9 @@ class Scene:
             ids = np.asarray(mesh_ids)
             if ids.shape != (len(faces),) or ids.dtype.kind not in "iu" or int(ids.min()) < 0:
                 raise ValueError(f"mesh_ids must be ({len(faces)},) non-negative integers, one per face, got {ids.dtype} of shape {ids.shape}")
-            if int(ids.max()) >= len(faces):  # (ids number meshes: there are at most as many as faces)
-                raise ValueError(f"mesh_ids must number the meshes from 0, below the {len(faces)} faces, got {int(ids.max())}")
+            meshes = len(faces) if radiance is None else max(len(faces), np.size(radiance) // 3)  # (at most one a face, or a radiance row)
+            if int(ids.max()) >= meshes:
+                raise ValueError(f"mesh_ids must number the meshes from 0, below {meshes} (the faces, or the radiance rows), got {int(ids.max())}")
             self.mesh_ids = ids.astype(np.int64)
         n_meshes = int(self.mesh_ids.max()) + 1
         radiance = np.zeros((n_meshes, 3), np.float32) if radiance is None else check_mesh_radiance(radiance, n_meshes)
@@ -346,14 +347,12 @@ class Scene:
         return np.concatenate(list(parts))
 
     @functools.cached_property
-    def triangle_errors(self) -> np.ndarray:
-        """(F,) float64 :func:`triangle_errors` of the scene's triangles (computed on first use)."""
-        return triangle_errors(self.vertices, self.faces)
-
-    @functools.cached_property
     def largest_triangle_error(self) -> float:
-        """The largest of :attr:`triangle_errors`: a point whose own offset is at least this needs no probe."""
-        return float(self.triangle_errors.max())
+        """The largest :func:`triangle_errors` of the scene's triangles (computed on first use, in
+        one compiled pass): a point whose own offset is at least this needs no probe."""
+        from .native.triangles import largest_triangle_error
+
+        return float(largest_triangle_error(self.vertices, self.faces, float(OFFSET_ULPS)))
 
     def closest_hits(self, origins: np.ndarray, directions: np.ndarray, native: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """The triangle each ray (N, 3) float32 hits first, or -1, as (N,) int32, and its distance,

@@ -259,13 +259,14 @@ def write_exr(
             ``{"torch_affinity.sampler": "env"}``). ``int`` values must fit in
             int32. ``float`` values are stored as 32-bit floats (about 7
             significant digits), so use a ``str`` if you need an exact value.
-        half: Write float channels as HALF (``float16``). Finite values above
-            65504 become ``inf``, and numpy warns about the overflow.
+        half: Write float channels as HALF (``float16``, largest finite 65504).
 
     Raises:
         ValueError: If a channel is not 2-D, the shapes differ, there are no
             channels, a channel name appears twice, integer values are
-            negative or above the uint32 maximum, or a header attribute is
+            negative or above the uint32 maximum, a finite float value is
+            beyond the file type's range (float32, or half with ``half``:
+            it would be stored as ``inf``), or a header attribute is
             reserved or its int value does not fit in int32.
         TypeError: If a channel has a dtype that is not float, int or bool, or
             a header value is not ``str``/``int``/``float``.

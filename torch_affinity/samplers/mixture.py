@@ -21,11 +21,19 @@ def check_techniques(a: object, b: object, mixture: str) -> None:
             raise ValueError(f"{mixture}'s {name} technique must be a sampler (with sample and pdf), got {type(t).__name__}")
         if getattr(t, "rays_per_candidate", 1) != 1 or getattr(t, "dims", 2) != 2:
             raise ValueError(f"{mixture}'s {name} technique must draw one ray from two numbers, not {type(t).__name__}")
-    ea, eb = getattr(a, "env", None), getattr(b, "env", None)
-    if ea is not None and eb is not None and ea is not eb:
-        same = ea.radiance.shape == eb.radiance.shape and torch.equal(ea.radiance, eb.radiance) and torch.equal(ea.to_world, eb.to_world)
-        if not same:
+    maps = _maps(a) + _maps(b)
+    for other in maps[1:]:
+        if other is not maps[0] and not (
+            other.radiance.shape == maps[0].radiance.shape and torch.equal(other.radiance, maps[0].radiance) and torch.equal(other.to_world, maps[0].to_world)
+        ):
             raise ValueError(f"{mixture}'s techniques are built on different environment maps: build both on the same EnvironmentMap")
+
+
+def _maps(technique: object) -> list:
+    """The environment maps a technique samples with (those of a nested mixture's techniques too)."""
+    if getattr(technique, "env", None) is not None:
+        return [technique.env]
+    return [m for part in ("a", "b") if hasattr(technique, part) for m in _maps(getattr(technique, part))]
 
 
 def _split(u0: torch.Tensor, fraction: float) -> tuple[torch.Tensor, torch.Tensor]:
