@@ -301,7 +301,9 @@ def build_items(jobs: Sequence[Job], noisy_rays: Sequence[int], target_rays: int
         try:  # a sampler biased for the scene (an emitting mesh) fails here, not after earlier jobs' renders
             check_scene_and_sampler(description.scene, description.sampler.build(description.env))
         except ValueError as err:
-            raise ValueError(f"{scene_file}: [sampler] name = {description.sampler.name!r}, base = {description.sampler.base!r}: {err}") from None
+            settings = description.sampler
+            base = f", base = {settings.base!r}" if settings.name == "affinity" else ""
+            raise ValueError(f"{scene_file}: [sampler] name = {settings.name!r}{base}: {err}") from None
         views = list(job.views) or [View("default")]
         seen: set[str] = set()
         for view in views:
