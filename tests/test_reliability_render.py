@@ -228,6 +228,7 @@ def test_generate_budgets(tmp_path: Path, assets: Path, capsys) -> None:
     out = tmp_path / "data"
     fails(["generate", str(jobs), "--out", str(out), "--noisy", "64", "--target", "4"], capsys, "--target (4) must exceed", "64")
     fails(["generate", str(jobs), "--out", str(out), "--noisy", "0", "--target", "4"], capsys, "--noisy")
+    fails(["generate", str(jobs), "--out", str(out), "--noisy", "-8", "16", "--target", "64"], capsys, "--noisy must be at least 1, got -8")
     assert not out.exists()
 
 

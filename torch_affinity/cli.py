@@ -476,7 +476,7 @@ def _join_negative_numbers(parser: argparse.ArgumentParser, argv: list[str]) -> 
     for sub in subparsers:
         for p in sub.choices.values():
             for action in p._actions:
-                if action.type in (int, float):
+                if action.type in (int, float) and action.nargs is None:  # (a list option's values stay apart: --noisy -8 16)
                     numeric.update(o for o in action.option_strings if o.startswith("--"))
     out: list[str] = []
     i = 0
