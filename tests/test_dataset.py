@@ -278,3 +278,13 @@ def test_a_scene_named_like_the_manifest_is_refused(assets: Path, tmp_path: Path
     with pytest.raises(ValueError, match="'manifest.json' is the dataset's manifest file"):
         generate_dataset([Job(assets / "a.toml", [View("v")], name="manifest.json")], tmp_path / "out", noisy_rays=NOISY, target_rays=TARGET, progress=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_tls_scheduler_without_tls_settings_is_named(assets: Path, tmp_path: Path) -> None:
+    # distributed raises a TypeError (no ssl_context) for a tls:// address when the client has no
+    # TLS configuration: a one-line error naming what is missing, before anything is rendered.
+    import dask
+
+    with dask.config.set({"distributed.comm.tls.ca-file": None, "distributed.comm.tls.client.cert": None, "distributed.comm.tls.client.key": None}):
+        with pytest.raises(ValueError, match="this client has no TLS settings"):
+            generate_dataset(make_jobs(assets)[:1], tmp_path / "out", noisy_rays=NOISY, target_rays=TARGET, scheduler="tls://127.0.0.1:1", progress=False)

@@ -433,7 +433,7 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noisy", type=int, nargs="+", default=[16, 64], help="candidates per pixel of the noisy inputs (default 16 64)")
     p.add_argument("--target", type=int, default=1024, help="candidates per pixel of the targets, above every --noisy (default 1024)")
     p.add_argument("--seed", type=int, default=0, help="base seed; each image's seed is derived from it (default 0)")
-    p.add_argument("--scheduler", default=None, help="Dask scheduler address tcp://host:port (default: render in this process)")
+    p.add_argument("--scheduler", default=None, help="Dask scheduler address tcp://host:port or tls://host:port (default: render in this process)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -544,11 +544,18 @@ def _connect(scheduler: Any):
     if isinstance(scheduler, Client):
         return scheduler, False
     if not isinstance(scheduler, str):
-        raise ValueError(f"scheduler must be an address like 'tcp://host:8786' or a distributed.Client, got {scheduler!r}")
+        raise ValueError(f"scheduler must be an address like 'tcp://host:8786' (or 'tls://host:8786') or a distributed.Client, got {scheduler!r}")
     try:
         return Client(scheduler, timeout="10s"), True
     except (OSError, TimeoutError) as err:
         raise OSError(f"cannot connect to the Dask scheduler {scheduler}: {err}") from None
+    except TypeError:  # (distributed's complaint when a tls:// address meets no TLS settings)
+        if scheduler.startswith("tls://"):
+            raise ValueError(
+                f"cannot connect to the Dask scheduler {scheduler}: this client has no TLS settings (Dask's config, "
+                "distributed.comm.tls: ca-file and the client's certificate and key)"
+            ) from None
+        raise
 
 
 def generate_dataset(
