@@ -83,7 +83,8 @@ def cli_fails(argv: list[str], capsys: pytest.CaptureFixture, *fragments: str) -
 def interrupted_cli(argv: list[str]) -> str:
     """Run ``python -m torch_affinity ARGV`` in a subprocess, send Ctrl-C once it shows output on
     stderr (a progress bar after 2 s: the work is running), and require that it stops within 60 s
-    with exit status 130, the resume hint and no traceback. Returns stderr."""
+    with exit status 130, the resume hint (generate) or that nothing was written (the others), and
+    no traceback. Returns stderr."""
     import os
     import signal
     import subprocess
@@ -107,5 +108,6 @@ def interrupted_cli(argv: list[str]) -> str:
         assert proc.returncode == 130
     finally:
         proc.kill()
-    assert "interrupted; rerun the same command to resume" in err and "Traceback" not in err
+    said = "interrupted; rerun the same command to resume" if argv[0] == "generate" else "interrupted; nothing was written"
+    assert said in err and "Traceback" not in err
     return err

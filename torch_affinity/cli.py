@@ -502,8 +502,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(_join_negative_numbers(parser, list(sys.argv[1:] if argv is None else argv)))
     try:
         return {"gather": _run_gather, "example": _run_example, "render": _run_render, "generate": _run_generate}[args.command](args)
-    except KeyboardInterrupt:
-        print("interrupted; rerun the same command to resume", file=sys.stderr)
+    except KeyboardInterrupt:  # (only generate keeps what it finished; the others write all or nothing)
+        what = "rerun the same command to resume" if args.command == "generate" else "nothing was written"
+        print(f"interrupted; {what}", file=sys.stderr)
         return 130
     except (ValueError, FileNotFoundError, OSError, RuntimeError, MemoryError) as err:
         print(f"error: {err}", file=sys.stderr)
