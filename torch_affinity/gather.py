@@ -177,11 +177,11 @@ def gather_irradiance(
         # Shared learning: neighbours next to each other, then the gather in that order. (The
         # permutations use index_select: advanced indexing runs an OpenMP region whose threads
         # then spin for milliseconds, on the cores the native workers are about to use.)
-        order = spatial_order(positions, normals)
+        order = spatial_order(positions, normals, checked=True)
         sorted_positions, sorted_normals = positions.index_select(0, order), normals.index_select(0, order)
         result = _gather_ordered(
             scene, sorted_positions, sorted_normals, sampler, goal.index_select(0, order), cap.index_select(0, order),
-            share_weights(sorted_positions, sorted_normals, sampler.rule.share),
+            share_weights(sorted_positions, sorted_normals, sampler.rule.share, checked=True),
             ids=order, uniform=None, budget=budget, max_candidates=max_candidates, **options,
         )
         inverse = torch.empty_like(order)
