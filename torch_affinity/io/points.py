@@ -46,18 +46,18 @@ def load_points(path: str | os.PathLike) -> tuple[torch.Tensor, torch.Tensor]:
         raise ValueError(f"{path} is not an .npz file (numpy.savez of positions and normals)")
     try:
         with np.load(path, allow_pickle=False) as data:
-            missing = [k for k in ("positions", "normals") if k not in data.files]
-            if missing:
-                raise ValueError(f"{path} lacks array(s) {', '.join(missing)} (has: {', '.join(data.files) or 'none'})")
-            positions, normals = data["positions"], data["normals"]
+            files = data.files
+            arrays = {k: data[k] for k in ("positions", "normals")} if {"positions", "normals"} <= set(files) else {}
     except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as err:
         raise ValueError(f"{path} is not a readable .npz file: {err}") from None
     except ValueError as err:
         if "pickle" in str(err):
             raise ValueError(f"{path}: an array holds pickled (object) data; positions and normals must be float arrays") from None
-        if str(err).startswith(str(path)):
-            raise
         raise ValueError(f"{path} is not a readable .npz file: {err}") from None  # a bad .npy header or member
+    missing = [k for k in ("positions", "normals") if k not in arrays]
+    if missing:
+        raise ValueError(f"{path} lacks array(s) {', '.join(missing)} (has: {', '.join(files) or 'none'})")
+    positions, normals = arrays["positions"], arrays["normals"]
     try:
         return check_points(positions, normals)
     except (ValueError, TypeError) as err:
