@@ -53,3 +53,23 @@ def test_the_predicted_budget_caps_each_point_at_its_own_budget() -> None:
     nrm = torch.tensor([[0.0, 0, -1], [0, 0, 1], [0, 0, -1]])
     r = ta.gather_irradiance(None, torch.zeros(3, 3), nrm, ta.EnvironmentSampler(ta.EnvironmentMap(rgb)), torch.tensor([100, 10000, 100]), budget="predicted")
     assert r.candidates[0] == r.candidates[2] == 6400 and r.traced[0] == 0
+
+
+def test_the_predicted_pilot_draws_no_more_than_the_cap(monkeypatch) -> None:
+    # With max_candidates below rays, the pilot draws the cap, not rays: it may not cost more
+    # than the main pass it sizes (which the cap limits too).
+    from torch_affinity import gather as gather_module
+
+    asked = []
+    real = gather_module.gather_irradiance
+
+    def spy(*args, **kwargs):
+        asked.append(args[4].clone() if isinstance(args[4], torch.Tensor) else args[4])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(gather_module, "gather_irradiance", spy)
+    env = ta.EnvironmentMap.constant(1.0, 16)
+    pos, nrm = torch.zeros(4, 3), torch.tensor([[0.0, 0.0, 1.0]]).expand(4, 3)
+    r = real(None, pos, nrm, ta.EnvironmentSampler(env), 256, budget="predicted", max_candidates=40, seed=0)
+    assert (r.candidates == 40).all()
+    assert [a.tolist() for a in asked] == [[40] * 4, [40] * 4]  # the pilot, then the main pass

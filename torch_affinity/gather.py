@@ -103,7 +103,7 @@ def gather_irradiance(
       estimator, consistent but **biased** by O(1/N) (even with constant acceptance a,
       E[N / T] > a).
     - ``"predicted"``: targets ``rays`` traced rays and stays **exactly unbiased**. A pilot pass
-      with ``rays`` candidates per point and an independent seed measures each point's
+      with ``rays`` candidates per point (at most ``max_candidates``) and an independent seed measures each point's
       acceptance; the main pass then draws a fixed ``ceil(rays / rate)`` candidates per point
       (at most ``max_candidates``). The pilot's rays are not used in the estimate; its time
       counts in ``seconds``.
@@ -165,7 +165,9 @@ def gather_irradiance(
         seed=seed, sequence=sequence, ray_epsilon=ray_epsilon, engine=engine, threads=threads, group_size=group_size, tile_rays=tile_rays, progress=progress
     )
     if budget == "predicted":
-        pilot = gather_irradiance(scene, positions, normals, sampler, goal, **{**options, "seed": seed ^ PILOT_SEED})
+        # (A pilot of ``rays`` candidates a point, or of its cap when that is lower: never more
+        # candidates than the main pass may draw.)
+        pilot = gather_irradiance(scene, positions, normals, sampler, torch.minimum(goal, cap), **{**options, "seed": seed ^ PILOT_SEED})
         own = pilot.traced if pilot.pilot_traced is None else pilot.traced - pilot.pilot_traced  # (a share pilot's rays are not its candidates')
         rate = (own + 1).to(torch.float64) / (pilot.candidates + 2).to(torch.float64)  # Laplace-smoothed
         main = torch.ceil(goal.to(torch.float64) / rate).to(torch.int64)
