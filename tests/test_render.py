@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import struct
@@ -416,6 +417,10 @@ def test_scene_file_loads(assets: Path, tmp_path: Path, monkeypatch) -> None:
     np.testing.assert_allclose(lamp_faces.reshape(-1, 3).mean(0), [1.5, 0, 1.5], atol=1e-6)
     settings = desc.settings()
     assert settings["sampler"] == "affinity" and settings["rays"] == "8" and settings["camera.size"] == "16x12"
+    assert (settings["base"], settings["rule"]) == ("mis", "efficient")
+    # Only the affinity sampler has a base and a rule: a mis render's header names neither.
+    settings = desc.settings(dataclasses.replace(desc.sampler, name="mis"))
+    assert settings["sampler"] == "mis" and "base" not in settings and "rule" not in settings
 
 
 def test_scene_file_defaults_and_no_meshes(assets: Path) -> None:

@@ -124,11 +124,13 @@ class SceneDescription:
     mesh_files: list[Path]
 
     def settings(self, sampler: SamplerSettings | None = None) -> dict[str, str]:
-        """Render settings as strings (for EXR header attributes), with ``sampler`` overriding the file's."""
+        """Render settings as strings (for EXR header attributes), with ``sampler`` overriding the
+        file's; ``base`` and ``rule`` only for the affinity sampler (no other sampler uses them)."""
         s = sampler or self.sampler
         c = self.camera
         out = {"scene": str(self.path), "environment": str(self.environment_file), "meshes": ", ".join(map(str, self.mesh_files))}
-        out.update({"sampler" if k == "name" else k: str(v) for k, v in asdict(s).items()})
+        used = asdict(s) if s.name == "affinity" else {k: v for k, v in asdict(s).items() if k not in ("base", "rule")}
+        out.update({"sampler" if k == "name" else k: str(v) for k, v in used.items()})
         out.update({"camera.position": str(list(c.position)), "camera.look_at": str(list(c.look_at)), "camera.up": str(list(c.up)),
                     "camera.fov": str(c.fov_deg), "camera.size": f"{c.width}x{c.height}"})
         return out
