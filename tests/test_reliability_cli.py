@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import os
 import pickle
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
 
-from conftest import cli_fails, interrupted_cli
+from conftest import REPO, cli_fails, interrupted_cli
 from torch_affinity.cli import commit_outputs, main
 
 
@@ -128,6 +130,24 @@ def test_map_files(example: Path, tmp_path: Path, capsys) -> None:
     (tmp_path / "cut.exr").write_bytes(data[: len(data) // 2])
     fails(gather(example, out, env=tmp_path / "cut.exr"), capsys, "cut.exr", "truncated or corrupt")
     assert_nothing_at(out)
+
+
+def test_a_corrupt_map_leaves_stdout_to_the_results(example: Path, tmp_path: Path) -> None:
+    # The OpenEXR library prints its warning about a corrupt chunk to the process's stdout (C++,
+    # not sys.stdout): a pipeline reading gather's output got "Warning: Exception raised reading
+    # pixel data...". It goes to stderr, with the error.
+    data = (example / "env.exr").read_bytes()
+    (tmp_path / "cut.exr").write_bytes(data[: len(data) // 2])
+    out = tmp_path / "o.npz"
+    env = {**{k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}, "PYTHONPATH": str(REPO)}
+    done = subprocess.run([sys.executable, "-m", "torch_affinity", *gather(example, out, env=tmp_path / "cut.exr")],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 1 and done.stdout == "", (done.stdout, done.stderr)
+    assert "truncated or corrupt" in done.stderr and "cut.exr" in done.stderr
+    # A good map's read writes nothing anywhere, and the reader's stdout is its own again.
+    script = f"from torch_affinity.io.exr import read_exr; read_exr({str(example / 'env.exr')!r}); print('read')"
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
+    assert (done.returncode, done.stdout, done.stderr) == (0, "read\n", "")
 
 
 def test_mesh_files(example: Path, tmp_path: Path, capsys) -> None:

@@ -22,8 +22,11 @@ those bindings behave, and what this module does about it:
 
 from __future__ import annotations
 
+import contextlib
+import io
 import numbers
 import os
+import sys
 
 import numpy as np
 import OpenEXR
@@ -51,13 +54,19 @@ def _read_first_part(path: str | os.PathLike, header_only: bool) -> tuple[dict, 
         magic = fh.read(len(_MAGIC))
     if magic != _MAGIC:
         raise ValueError(f"{path!r} is not an OpenEXR file")
+    # The binding prints its warnings (a corrupt chunk) to sys.stdout, where a pipeline reading
+    # this program's output would get them: they are kept, and go to stderr if the file reads.
+    said = io.StringIO()
     try:
-        exr = OpenEXR.File(path, separate_channels=True, header_only=header_only)
-        # A corrupt file can construct with zero parts (after a printed warning);
-        # the error only shows up when a part is accessed.
-        return exr.header(), exr.channels()
+        with contextlib.redirect_stdout(said):
+            exr = OpenEXR.File(path, separate_channels=True, header_only=header_only)
+            # A corrupt file can construct with zero parts (after a printed warning);
+            # the error only shows up when a part is accessed.
+            header, channels = exr.header(), exr.channels()
     except (RuntimeError, ValueError) as err:
         raise ValueError(f"cannot read OpenEXR file {path!r}: {err}") from err
+    sys.stderr.write(said.getvalue())
+    return header, channels
 
 
 def read_exr_header(path: str | os.PathLike) -> dict:
