@@ -168,8 +168,9 @@ def load_meshes(path: str | os.PathLike) -> list[trimesh.Trimesh]:
 
     Raises:
         FileNotFoundError: the file does not exist.
-        ValueError: an unsupported format, an empty file, or one that cannot be read as a mesh
-            (the message names the file).
+        ValueError: an unsupported format, an empty file, or one that cannot be read as a mesh,
+            or not faithfully (:func:`~torch_affinity.io.meshes.check_mesh_file`; the message
+            names the file).
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -181,6 +182,9 @@ def load_meshes(path: str | os.PathLike) -> list[trimesh.Trimesh]:
         raise ValueError(f"{path}: mesh file is empty (0 bytes)")
     import trimesh
 
+    from .io.meshes import check_mesh_file
+
+    check_mesh_file(path)  # (what trimesh would read without a word, but wrongly)
     try:
         loaded = trimesh.load(path, force="scene", process=False)
         return [m for m in loaded.dump() if isinstance(m, trimesh.Trimesh)]
