@@ -253,6 +253,29 @@ def test_read_rgb_refuses_luminance_chroma_and_partial_windows(tmp_path):
         read_rgb_exr(tmp_path / "window.exr")
 
 
+def test_read_rgb_refuses_several_parts_and_cube_maps(tmp_path):
+    # Only the first part was read: a black "shadow" part before the sky gave E = 0 with exit 0.
+    # A cube map's faces, stacked, were read as rows of latitude.
+    def header():
+        return {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+
+    one = np.ones((H, W), np.float32)
+    parts = [OpenEXR.Part(header(), {"R": 0 * one, "G": 0 * one, "B": 0 * one}, name="shadow"),
+             OpenEXR.Part(header(), {"R": one, "G": one, "B": one}, name="sky")]
+    with OpenEXR.File(parts) as exr:
+        exr.write(str(tmp_path / "parts.exr"))
+    with pytest.raises(ValueError, match=r"parts\.exr' has 2 parts \('shadow', 'sky'\)"):
+        read_rgb_exr(tmp_path / "parts.exr")
+    faces = np.ones((6 * W, W), np.float32)
+    with OpenEXR.File({**header(), "envmap": OpenEXR.ENVMAP_CUBE}, {"R": faces, "G": faces, "B": faces}) as exr:
+        exr.write(str(tmp_path / "cube.exr"))
+    with pytest.raises(ValueError, match="not a lat-long .*envmap attribute is ENVMAP_CUBE"):
+        read_rgb_exr(tmp_path / "cube.exr")
+    with OpenEXR.File({**header(), "envmap": OpenEXR.ENVMAP_LATLONG}, {"R": one, "G": one, "B": one}) as exr:
+        exr.write(str(tmp_path / "latlong.exr"))
+    assert read_rgb_exr(tmp_path / "latlong.exr").shape == (H, W, 3)  # (a lat-long map may say so)
+
+
 def test_values_beyond_the_file_type_are_refused_not_written_as_inf(tmp_path):
     for half, value in ((False, 1e39), (True, 7e4)):
         rgb = np.ones((H, W, 3))

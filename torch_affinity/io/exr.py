@@ -47,8 +47,9 @@ _RESERVED_ATTRIBUTES = frozenset(
 _INTERLEAVED_KEYS = ("RGB", "RGBA")
 
 
-def _read_first_part(path: str | os.PathLike, header_only: bool) -> tuple[dict, dict]:
-    """Open ``path`` and return ``(header, channels)`` of its first part."""
+def _read_first_part(path: str | os.PathLike, header_only: bool) -> tuple[dict, dict, list[str]]:
+    """Open ``path`` and return ``(header, channels)`` of its first part, and the names of all of
+    its parts (one, unnamed, for a single-part file)."""
     path = os.fspath(path)
     with open(path, "rb") as fh:  # FileNotFoundError etc. carry the path.
         magic = fh.read(len(_MAGIC))
@@ -63,10 +64,11 @@ def _read_first_part(path: str | os.PathLike, header_only: bool) -> tuple[dict, 
             # A corrupt file can construct with zero parts (after a printed warning);
             # the error only shows up when a part is accessed.
             header, channels = exr.header(), exr.channels()
+            parts = [str(part.name() or "") for part in exr.parts]
     except (RuntimeError, ValueError) as err:
         raise ValueError(f"cannot read OpenEXR file {path!r}: {err}") from err
     sys.stderr.write(said.getvalue())
-    return header, channels
+    return header, channels, parts
 
 
 def read_exr_header(path: str | os.PathLike) -> dict:
@@ -86,7 +88,7 @@ def read_exr_header(path: str | os.PathLike) -> dict:
         FileNotFoundError: If ``path`` does not exist.
         ValueError: If ``path`` is not a readable OpenEXR file.
     """
-    header, _ = _read_first_part(path, header_only=True)
+    header, _, _ = _read_first_part(path, header_only=True)
     return header
 
 
@@ -105,7 +107,7 @@ def read_exr(path: str | os.PathLike) -> dict[str, np.ndarray]:
         FileNotFoundError: If ``path`` does not exist.
         ValueError: If ``path`` is not a readable OpenEXR file.
     """
-    _, channels = _read_first_part(path, header_only=False)
+    _, channels, _ = _read_first_part(path, header_only=False)
     return _arrays(channels)
 
 
@@ -136,11 +138,17 @@ def read_rgb_exr(path: str | os.PathLike) -> np.ndarray:
 
     Raises:
         FileNotFoundError: If ``path`` does not exist.
-        ValueError: If ``path`` is not a readable OpenEXR file, or has neither
-            ``R``, ``G``, ``B`` nor ``Y`` channels. The message lists the
-            channels that were found.
+        ValueError: If ``path`` is not a readable OpenEXR file, has several parts, is a
+            cube map (its ``envmap`` attribute), or has neither ``R``, ``G``, ``B`` nor ``Y``
+            channels. The message lists the parts or channels that were found.
     """
-    header, stored = _read_first_part(path, header_only=False)
+    header, stored, parts = _read_first_part(path, header_only=False)
+    if len(parts) > 1:  # (which part is the image is the file's author's to say)
+        raise ValueError(f"{os.fspath(path)!r} has {len(parts)} parts ({', '.join(map(repr, parts))}); an image of one part is needed (save that part alone)")
+    envmap = header.get("envmap")
+    if envmap is not None and envmap != OpenEXR.ENVMAP_LATLONG:  # (a cube map's faces are not rows of latitude)
+        name = getattr(envmap, "name", str(envmap))
+        raise ValueError(f"{os.fspath(path)!r} is not a lat-long (equirectangular) map: its envmap attribute is {name}")
     window, display = header.get("dataWindow"), header.get("displayWindow")
     if window is not None and display is not None and not all(np.array_equal(a, b) for a, b in zip(window, display)):
         # (pixels outside the data window are not black to every reader: refuse rather than stretch)
