@@ -288,3 +288,19 @@ def test_a_tls_scheduler_without_tls_settings_is_named(assets: Path, tmp_path: P
     with dask.config.set({"distributed.comm.tls.ca-file": None, "distributed.comm.tls.client.cert": None, "distributed.comm.tls.client.key": None}):
         with pytest.raises(ValueError, match="this client has no TLS settings"):
             generate_dataset(make_jobs(assets)[:1], tmp_path / "out", noisy_rays=NOISY, target_rays=TARGET, scheduler="tls://127.0.0.1:1", progress=False)
+
+
+@pytest.mark.parametrize("address", ["tcp://127.0.0.1:notaport", "inproc://x"])
+def test_a_malformed_scheduler_address_is_named(assets: Path, tmp_path: Path, address: str) -> None:
+    # distributed's parsing said "invalid literal for int() with base 10" or "not enough values to unpack".
+    with pytest.raises(ValueError, match=f"bad Dask scheduler address '{address}'"):
+        generate_dataset(make_jobs(assets)[:1], tmp_path / "out", noisy_rays=NOISY, target_rays=TARGET, scheduler=address, progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(("scene", "view"), [("s\n", "v"), ("s", "v0\n")])
+def test_names_ending_in_a_newline_are_refused(assets: Path, tmp_path: Path, scene: str, view: str) -> None:
+    # The name pattern's $ also matched before a final newline: directories "s\n/v0\n" were made.
+    with pytest.raises(ValueError, match="letters, digits"):
+        generate_dataset([Job(assets / "a.toml", [View(view)], name=scene)], tmp_path / "out", noisy_rays=NOISY, target_rays=TARGET, progress=False)
+    assert not (tmp_path / "out").exists()

@@ -184,7 +184,7 @@ def derive_seed(base_seed: int, scene: str, view: str, kind: str, rays: int) -> 
 
 
 def _check_name(what: str, name: object) -> str:
-    if not isinstance(name, str) or not _NAME_PATTERN.match(name):
+    if not isinstance(name, str) or not _NAME_PATTERN.fullmatch(name):  # (match's $ also matches before a final newline)
         raise ValueError(f"{what} must be a name of letters, digits, '.', '_' or '-' (not starting with '.', '_' or '-'), got {name!r}")
     return name
 
@@ -556,6 +556,8 @@ def _connect(scheduler: Any):
                 "distributed.comm.tls: ca-file and the client's certificate and key)"
             ) from None
         raise
+    except ValueError as err:  # (a port that is not a number, a protocol without a host: distributed's parsing)
+        raise ValueError(f"bad Dask scheduler address {scheduler!r} ({err}): expected one like 'tcp://host:8786'") from None
 
 
 def generate_dataset(
