@@ -99,3 +99,11 @@ def test_an_obj_face_with_vertex_index_zero_is_refused(tmp_path: Path) -> None:
     # Zeros elsewhere are fine: coordinates, texture and normal indices, comments.
     (tmp_path / "fine.obj").write_text(vertices + "# f 1 2 0\nvt 0 0\nvn 0 0 1\nf 1/1/1 2/1/1 3/1/1\nf 1//1 3//1 4//1\n")
     assert len(ta.Scene.from_file(tmp_path / "fine.obj").faces) == 2
+
+
+def test_a_text_mesh_that_is_not_utf8_loads(tmp_path: Path) -> None:
+    # trimesh decodes such files with charset-normalizer, which was not a dependency: "cannot read
+    # mesh: ModuleNotFoundError: No module named 'charset_normalizer'" for a valid OBJ with a
+    # Latin-1 comment.
+    (tmp_path / "latin1.obj").write_bytes(b"# caf\xe9\nv -1 -1 1\nv 1 -1 1\nv 1 1 1\nf 1 2 3\n")
+    assert len(ta.Scene.from_file(tmp_path / "latin1.obj").faces) == 1
