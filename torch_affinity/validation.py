@@ -219,9 +219,12 @@ def check_tensor(name: str, value: object) -> torch.Tensor:
         raise ValueError(f"{name} is not an array: {err}") from None
     if array.dtype == object or array.dtype.kind not in "biuf":
         raise ValueError(f"{name} must be a numeric array, got dtype {array.dtype}")
+    if array.dtype.kind == "f" and array.dtype.itemsize > 8:  # (torch has no long double)
+        raise ValueError(f"{name} has dtype {array.dtype}, which torch cannot hold: convert it to float64")
     if not array.dtype.isnative:
         array = array.astype(array.dtype.newbyteorder("="))
-    return torch.from_numpy(np.ascontiguousarray(array))
+    # (ascontiguousarray makes a 0-d array 1-d: its shape would be misreported)
+    return torch.from_numpy(np.ascontiguousarray(array).reshape(array.shape))
 
 
 def check_points(positions: object, normals: object) -> tuple[torch.Tensor, torch.Tensor]:
