@@ -418,6 +418,8 @@ def test_scene_file_loads(assets: Path, tmp_path: Path, monkeypatch) -> None:
     settings = desc.settings()
     assert settings["sampler"] == "affinity" and settings["rays"] == "8" and settings["camera.size"] == "16x12"
     assert (settings["base"], settings["rule"]) == ("mis", "efficient")
+    rotated = load_scene_file(write_scene(assets, edit("rotate = 0.0", "rotate = 30.0").replace('up = "z"', 'up = "y"', 1), name="rotated.toml"))
+    assert (rotated.settings()["environment.up"], rotated.settings()["environment.rotate"]) == ("y", "30.0")  # (the header can rebuild the map)
     # Only the affinity sampler has a base and a rule: a mis render's header names neither.
     settings = desc.settings(dataclasses.replace(desc.sampler, name="mis"))
     assert settings["sampler"] == "mis" and "base" not in settings and "rule" not in settings

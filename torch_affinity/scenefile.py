@@ -112,6 +112,8 @@ class SceneDescription:
         sampler: the sampler settings.
         environment_file: resolved path of the map.
         mesh_files: resolved paths of the meshes, in file order.
+        environment_up, environment_rotate: the map's orientation (``[environment]`` ``up`` and
+            ``rotate``, degrees).
     """
 
     path: Path
@@ -122,13 +124,16 @@ class SceneDescription:
     sampler: SamplerSettings
     environment_file: Path
     mesh_files: list[Path]
+    environment_up: str = "z"
+    environment_rotate: float = 0.0
 
     def settings(self, sampler: SamplerSettings | None = None) -> dict[str, str]:
         """Render settings as strings (for EXR header attributes), with ``sampler`` overriding the
         file's; ``base`` and ``rule`` only for the affinity sampler (no other sampler uses them)."""
         s = sampler or self.sampler
         c = self.camera
-        out = {"scene": str(self.path), "environment": str(self.environment_file), "meshes": ", ".join(map(str, self.mesh_files))}
+        out = {"scene": str(self.path), "environment": str(self.environment_file), "environment.up": self.environment_up,
+               "environment.rotate": str(self.environment_rotate), "meshes": ", ".join(map(str, self.mesh_files))}
         used = asdict(s) if s.name == "affinity" else {k: v for k, v in asdict(s).items() if k not in ("base", "rule")}
         out.update({"sampler" if k == "name" else k: str(v) for k, v in used.items()})
         out.update({"camera.position": str(list(c.position)), "camera.look_at": str(list(c.look_at)), "camera.up": str(list(c.up)),
@@ -215,11 +220,11 @@ def _load_toml(path: Path) -> dict:
         raise ValueError(f"{path}: not a valid TOML file: {err}") from None
 
 
-def _load_environment(path: Path, data: object) -> tuple[EnvironmentMap, Path]:
+def _load_environment(path: Path, data: object) -> tuple[EnvironmentMap, Path, str, float]:
     t = _Table(path, "environment", data, ("file", "up", "rotate"))
     file, up, rotate = t.file("file"), t.string("up", ("z", "y"), "z"), t.number("rotate", 0.0)
     try:
-        return EnvironmentMap.from_exr(file, up, rotate), file
+        return EnvironmentMap.from_exr(file, up, rotate), file, up, float(rotate)
     except ValueError as err:
         raise ValueError(f"{path}: environment.file: {err}") from None
 
@@ -313,7 +318,7 @@ def load_scene_file(path: str | os.PathLike) -> SceneDescription:
     for section in ("environment", "camera"):
         if section not in data:
             raise ValueError(f"{path}: section [{section}] is missing (required)")
-    env, env_file = _load_environment(path, data["environment"])
+    env, env_file, env_up, env_rotate = _load_environment(path, data["environment"])
     camera = _load_camera(path, data["camera"])
     sampler = _load_sampler(path, data.get("sampler", {}))
     scene, albedo, mesh_files = _load_meshes(path, data.get("mesh", []))
@@ -321,7 +326,7 @@ def load_scene_file(path: str | os.PathLike) -> SceneDescription:
         given = data.get("sampler", {})
         if "base" not in given:  # (also for another sampler: render --sampler affinity then takes it)
             sampler = dataclasses.replace(sampler, base="mis")  # the env base alone misses the emitters' light
-    return SceneDescription(path, env, scene, albedo, camera, sampler, env_file, mesh_files)
+    return SceneDescription(path, env, scene, albedo, camera, sampler, env_file, mesh_files, env_up, env_rotate)
 
 
 __all__ = ["BUDGETS", "RULES", "SAMPLERS", "SamplerSettings", "SceneDescription", "load_scene_file"]
