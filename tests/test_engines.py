@@ -607,3 +607,33 @@ def test_kernel_constants_are_the_references() -> None:
     assert (kernels.DARK_ACCEPTANCE, kernels.GROUP_DARK_ACCEPTANCE, kernels.LIT_REACH) == (DARK_ACCEPTANCE, GROUP_DARK_ACCEPTANCE, LIT_REACH)
     assert (kernels.LUM_R, kernels.LUM_G, kernels.LUM_B) == LUMINANCE_WEIGHTS
     assert kernels.MIX_TOP == 1.0 - 2.0**-53  # samplers.mixture._split's clamp
+
+
+def test_warmup_compiles_every_kind_of_gather(room, monkeypatch, capsys) -> None:
+    """After ``python -m torch_affinity warmup``, no gather of any sampler, rule, budget or map
+    size and no render compiles a version of the native engine it did not make (a kind missing
+    from ``warmup.KINDS`` would)."""
+    from torch_affinity.cli import main
+    from torch_affinity.native import kernels
+    from torch_affinity.native.warmup import KINDS
+
+    assert main(["warmup"]) == 0
+    out = capsys.readouterr().out
+    assert out.count(" s\n") == len(KINDS) + 1 and "compiled for every kind of gather" in out  # (a line a kind, the ray queries)
+    compiled = {f: set(f.signatures) for f in (kernels.run_groups, kernels.draw_round, kernels.update_round, kernels.trace_rays)}
+    env = room.env
+    big = ta.EnvironmentMap(torch.rand(256, 512, 3, generator=torch.Generator().manual_seed(0)))
+    cosine = ta.CosineSampler(env)
+    samplers = [
+        ta.EnvironmentSampler(env), cosine, ta.MixtureSampler(ta.EnvironmentSampler(env), cosine, 0.5),
+        ta.ProductSampler(env), ta.MixtureSampler(ta.ProductSampler(env), cosine, 0.5),
+        ta.AffinitySampler(ta.EnvironmentSampler(env), rule="paper"), ta.AffinitySampler(cosine, share="pilot"),
+        ta.AffinitySampler(ta.MixtureSampler(ta.ProductSampler(env), cosine, 0.5), share="group", cells="equal-area"),
+        ta.AffinitySampler(ta.ProductSampler(big), share="group"), ta.MixtureSampler(ta.EnvironmentSampler(big), ta.CosineSampler(big), 0.5),
+    ]
+    p, n = room.positions[:40], room.normals[:40]
+    for sampler in samplers:
+        for budget in ("candidates", "traced"):
+            ta.gather_irradiance(room.scene(), p, n, sampler, 8, budget=budget, seed=0, engine="native", progress=False)
+    room.scene().closest_hits(np.zeros((2, 3), np.float32), np.tile(np.float32([0, 0, 1]), (2, 1)))
+    assert {f: set(f.signatures) for f in compiled} == compiled

@@ -15,6 +15,7 @@ import os
 import secrets
 import shutil
 import sys
+import time
 
 import numpy as np
 
@@ -459,6 +460,31 @@ def _run_generate(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------
 
 
+# --------------------------------------------------------------------------------------------
+# warmup
+
+
+def _add_warmup(sub: argparse._SubParsersAction) -> None:
+    sub.add_parser(
+        "warmup", help="compile the native engine for every kind of gather now",
+        description="Compile the native engine for every kind of gather now (a few minutes, once per machine and install: the versions are "
+                    "cached beside the package), so that no later gather, render or Dask worker waits 20-30 s for its kind. "
+                    "Run it after installing, or in a container image's build.",
+    )
+
+
+def _run_warmup(args: argparse.Namespace) -> int:
+    from .native.warmup import compile_all
+
+    start = time.perf_counter()
+    compile_all(lambda line: print(line, flush=True))
+    print(f"the native engine is compiled for every kind of gather ({time.perf_counter() - start:.1f} s)")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m torch_affinity", description="Unbiased batched irradiance estimation with adaptive importance sampling.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -466,6 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_example(sub)
     _add_render(sub)
     _add_generate(sub)
+    _add_warmup(sub)
     return parser
 
 
@@ -501,7 +528,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(_join_negative_numbers(parser, list(sys.argv[1:] if argv is None else argv)))
     try:
-        return {"gather": _run_gather, "example": _run_example, "render": _run_render, "generate": _run_generate}[args.command](args)
+        commands = {"gather": _run_gather, "example": _run_example, "render": _run_render, "generate": _run_generate, "warmup": _run_warmup}
+        return commands[args.command](args)
     except KeyboardInterrupt:  # (only generate keeps what it finished; the others write all or nothing)
         what = "rerun the same command to resume" if args.command == "generate" else "nothing was written"
         print(f"interrupted; {what}", file=sys.stderr)
