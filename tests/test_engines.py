@@ -510,6 +510,10 @@ def test_engine_choice() -> None:
     assert torch.equal(r.candidates, torch.full((2,), 8))
     with pytest.raises(ValueError, match="native engine cannot run PowerMISSampler"):
         ta.gather_irradiance(None, pos, nrm, power, 8, engine="native")
+    # A one-sample mixture with the cosine sampler first is none of "multi-ray, user-defined
+    # sampler or rating" (the message before): it says which mixtures the loop runs.
+    with pytest.raises(ValueError, match="native engine cannot run MixtureSampler: .* map technique first and the cosine sampler second"):
+        ta.gather_irradiance(None, pos, nrm, ta.MixtureSampler(ta.CosineSampler(env), ta.ProductSampler(env), 0.5), 8, engine="native")
     with pytest.raises(ValueError, match="engine must be one of .native., .torch., got .gpu."):
         ta.gather_irradiance(None, pos, nrm, ta.CosineSampler(env), 8, engine="gpu")
     custom = ta.AffinitySampler(ta.EnvironmentSampler(env), rule="paper", rating=lambda L, Le: torch.ones(L.shape[0], dtype=torch.float64))
