@@ -232,7 +232,7 @@ _announce_lock = threading.Lock()
 def _announce_compilation(args: tuple) -> None:
     """Say on stderr when the compiled loop is about to be compiled for these arguments' types
     (the first gather of its kind on a machine: a first gather, a product sampler, shared
-    learning, a large map; each is cached once compiled). Checked once per kind a process."""
+    learning; each is cached once compiled). Checked once per kind a process."""
     kind = tuple(a is None for a in args)  # what the compiled versions differ in
     with _announce_lock:
         if kind in _announced:
@@ -248,6 +248,10 @@ def _announce_compilation(args: tuple) -> None:
                    "`python -m torch_affinity warmup` compiles every kind at once)")
         print(f"torch_affinity: {message}", file=sys.stderr)
 
+
+_NO_BATCH_F, _NO_BATCH_I = np.zeros((0, 11), np.float64), np.zeros((0, 5), np.int64)
+"""The batch scratch of a gather that draws its samples one by one (``kernels.draw_round``'s
+``bf``, ``bi``: no rows)."""
 
 CACHE_LINE = 64
 """Bytes of a cache line (x86-64 and most ARM cores)."""
@@ -580,7 +584,7 @@ def run(
                 rule.kind, ws.current, ws.cells, ws.stats, rule.params, rule.heights, rule.offsets, rule.a_min, rule.row_terms, rule.col_cells, rule.nested,
                 *shared,
                 ws.ray_slot, ws.ray_o, ws.ray_d, ws.ray_wi, ws.ray_er, ws.ray_ec, ws.ray_w, ws.ray_bw, ws.ray_a, ws.ray_Le, ws.counted, ws.first_ray,
-                not emissive, ws.batch_f if batched else None, ws.batch_i if batched else None,
+                not emissive, ws.batch_f if batched else _NO_BATCH_F, ws.batch_i if batched else _NO_BATCH_I,
                 sums.count, sums.shift, sums.sum1, sums.sum2, sums.traced, ws.traced_here, ws.check, ws.deferred,
                 *pilot_args, ws.pilot_stats, ws.pilot_active,
                 emissive, face_radiance, scene_ptr, occluded8, intersect8, ws.hit, ws.rayhit, timed, clock, ws.timespec, ws.seconds,

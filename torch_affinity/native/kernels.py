@@ -877,15 +877,16 @@ def draw_round(
             emitting mesh: its value is 0 whatever it hits; ``estimator.dark_rays``).
         bf, bi: (BATCH, 11) float64 and (BATCH, 5) int64 scratch of :func:`draw_batch` (or
             :func:`draw_product_batch`), which then draws the samples of the map technique and
-            the mixture's cosine half in batches; None (Numba then compiles a version without
-            them) to draw them one by one, as for a map of fewer than :data:`BATCH_PIXELS`
-            pixels.
+            the mixture's cosine half in batches; arrays of no rows to draw them one by one, as
+            for a map of fewer than :data:`BATCH_PIXELS` pixels (a flag, not a type: one
+            compiled version for maps of every size).
 
     Returns:
         Rays written to the buffers; -1 if an acceptance is not in (0, 1] (NaN included).
     """
     G = points.shape[0]
     H, W, Gm, Gc = shape[0], shape[1], shape[2], shape[3]
+    batched = bf.shape[0] > 0
     step = TWO_PI / W
     identity = R[0] == 1.0 and R[4] == 1.0 and R[8] == 1.0 and R[1] == 0.0 and R[2] == 0.0 and R[3] == 0.0 and R[5] == 0.0 and R[6] == 0.0 and R[7] == 0.0
     n_rays = 0
@@ -961,7 +962,7 @@ def draw_round(
                 break
             n_counted += 1
             c = start + j
-            if bf is not None:  # a large map's numbers and samples: from draw_batch
+            if batched:  # a large map's numbers and samples: from draw_batch
                 b_j = j % BATCH
                 if b_j == 0:  # the numbers and samples of the next BATCH candidates
                     if ps is not None:
@@ -988,7 +989,7 @@ def draw_round(
             else:
                 mapped = samp_kind == ENV or u0 < fraction
                 lz = 0.0
-                if bf is not None:  # draw_batch's sample, of either technique
+                if batched:  # draw_batch's sample, of either technique
                     x, y, z, pa, lz = bf[b_j, 3], bf[b_j, 4], bf[b_j, 5], bf[b_j, 6], bf[b_j, 10]
                     er, ec = bi[b_j, 0], bi[b_j, 1]
                 elif mapped:
@@ -1024,7 +1025,7 @@ def draw_round(
             if er < 0:
                 er, ec = env_pixel(x, y, z, R, H, W, cos_edges, col_cos, col_sin)
             pix = er * W + ec
-            if bf is not None:  # (draw_batch's)
+            if batched:  # (draw_batch's)
                 L0, L1, L2 = np.float32(bf[b_j, 7]), np.float32(bf[b_j, 8]), np.float32(bf[b_j, 9])
             else:
                 L0, L1, L2 = rgb[pix, 0], rgb[pix, 1], rgb[pix, 2]

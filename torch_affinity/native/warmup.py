@@ -1,11 +1,11 @@
 """Compile the native engine for every kind of gather ahead of use.
 
 The compiled loop is specialised by what a gather carries (a product sampler's tables, shared
-learning's maps, a large map's batched draws): the first gather of each kind on a machine compiles
-its version, 20-30 s each, and caches it for every later process (Numba's cache, beside the
-package). :func:`compile_all` runs one tiny gather of every kind, so that no later gather, render
-or Dask worker waits: run it once after installing, or while building a container image
-(``python -m torch_affinity warmup``), so that the image carries the cache.
+learning's maps): the first gather of each kind on a machine compiles its version, 20-30 s each,
+and caches it for every later process (Numba's cache, beside the package). :func:`compile_all`
+runs one tiny gather of every kind, so that no later gather, render or Dask worker waits: run it
+once after installing, or while building a container image (``python -m torch_affinity
+warmup``), so that the image carries the cache.
 """
 
 from __future__ import annotations
@@ -18,14 +18,10 @@ import torch
 __all__ = ["KINDS", "compile_all"]
 
 KINDS = (
-    ("environment, cosine and mis samplers (small maps)", dict(large=False, product=False, share="none")),
-    ("the same with shared learning", dict(large=False, product=False, share="group")),
-    ("product samplers", dict(large=False, product=True, share="none")),
-    ("product samplers with shared learning", dict(large=False, product=True, share="group")),
-    ("large maps", dict(large=True, product=False, share="none")),
-    ("large maps with shared learning", dict(large=True, product=False, share="group")),
-    ("large maps, product samplers", dict(large=True, product=True, share="none")),
-    ("large maps, product samplers with shared learning", dict(large=True, product=True, share="group")),
+    ("environment, cosine and mis samplers", dict(product=False, share="none")),
+    ("the same with shared learning", dict(product=False, share="group")),
+    ("product samplers", dict(product=True, share="none")),
+    ("product samplers with shared learning", dict(product=True, share="group")),
 )
 """The kinds of gather the compiled loop has a version for: (what, settings of :func:`_gather_of_kind`)."""
 
@@ -40,17 +36,13 @@ def _box():
     return Scene.from_trimesh(box)
 
 
-def _gather_of_kind(large: bool, product: bool, share: str) -> None:
-    """One small gather of the kind: two points under a box, a map of 8 x 16 pixels or of the
-    fewest pixels drawn in batches (the rule, the budget and the base's mixture with the cosine
-    sampler are arguments of every version, not kinds of their own)."""
+def _gather_of_kind(product: bool, share: str) -> None:
+    """One small gather of the kind: two points under a box, a map of 8 x 16 pixels (the map's
+    size, the rule, the budget and the base's mixture with the cosine sampler are arguments of
+    every version, not kinds of their own)."""
     from .. import AffinitySampler, EnvironmentMap, EnvironmentSampler, ProductSampler, gather_irradiance
-    from . import kernels
 
-    height = 8
-    while large and height * 2 * height < kernels.BATCH_PIXELS:
-        height *= 2
-    env = EnvironmentMap.constant(1.0, height)
+    env = EnvironmentMap.constant(1.0, 8)
     base = ProductSampler(env) if product else EnvironmentSampler(env)
     positions = torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
     normals = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
