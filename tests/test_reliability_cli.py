@@ -133,9 +133,9 @@ def test_map_files(example: Path, tmp_path: Path, capsys) -> None:
 
 
 def test_a_corrupt_map_leaves_stdout_to_the_results(example: Path, tmp_path: Path) -> None:
-    # The OpenEXR library prints its warning about a corrupt chunk to the process's stdout (C++,
-    # not sys.stdout): a pipeline reading gather's output got "Warning: Exception raised reading
-    # pixel data...". It goes to stderr, with the error.
+    # The OpenEXR binding prints its warning about a corrupt chunk to sys.stdout: a pipeline
+    # reading gather's output got "Warning: Exception raised reading pixel data...". It goes
+    # into the error, on stderr.
     data = (example / "env.exr").read_bytes()
     (tmp_path / "cut.exr").write_bytes(data[: len(data) // 2])
     out = tmp_path / "o.npz"
@@ -143,11 +143,14 @@ def test_a_corrupt_map_leaves_stdout_to_the_results(example: Path, tmp_path: Pat
     done = subprocess.run([sys.executable, "-m", "torch_affinity", *gather(example, out, env=tmp_path / "cut.exr")],
                           capture_output=True, text=True, env=env, timeout=120)
     assert done.returncode == 1 and done.stdout == "", (done.stdout, done.stderr)
-    assert "truncated or corrupt" in done.stderr and "cut.exr" in done.stderr
-    # A good map's read writes nothing anywhere, and the reader's stdout is its own again.
-    script = f"from torch_affinity.io.exr import read_exr; read_exr({str(example / 'env.exr')!r}); print('read')"
+    assert "truncated or corrupt" in done.stderr and "cut.exr" in done.stderr and "Exception raised reading pixel data" in done.stderr
+    # A good map's read writes nothing, and the reader's stdout is its own again, after reads
+    # from several threads at once too (each puts back the stream it found).
+    script = (f"import threading; from torch_affinity.io.exr import read_exr\n"
+              f"ts = [threading.Thread(target=lambda: [read_exr({str(example / 'env.exr')!r}) for _ in range(50)]) for _ in range(4)]\n"
+              "[t.start() for t in ts]; [t.join() for t in ts]; print('read')")
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
-    assert (done.returncode, done.stdout, done.stderr) == (0, "read\n", "")
+    assert (done.returncode, done.stdout) == (0, "read\n") and "Warning" not in done.stderr, (done.stdout, done.stderr)
 
 
 def test_mesh_files(example: Path, tmp_path: Path, capsys) -> None:

@@ -27,6 +27,7 @@ import io
 import numbers
 import os
 import sys
+import threading
 
 import numpy as np
 import OpenEXR
@@ -56,19 +57,25 @@ def _read_first_part(path: str | os.PathLike, header_only: bool) -> tuple[dict, 
     if magic != _MAGIC:
         raise ValueError(f"{path!r} is not an OpenEXR file")
     # The binding prints its warnings (a corrupt chunk) to sys.stdout, where a pipeline reading
-    # this program's output would get them: they are kept, and go to stderr if the file reads.
+    # this program's output would get them: they are kept, and go to stderr if the file reads,
+    # into the error if it does not. (sys.stdout is the process's: one read at a time swaps it,
+    # so that every read puts back the stream it found.)
     said = io.StringIO()
     try:
-        with contextlib.redirect_stdout(said):
+        with _stdout_lock, contextlib.redirect_stdout(said):
             exr = OpenEXR.File(path, separate_channels=True, header_only=header_only)
             # A corrupt file can construct with zero parts (after a printed warning);
             # the error only shows up when a part is accessed.
             header, channels = exr.header(), exr.channels()
             parts = [str(part.name() or "") for part in exr.parts]
     except (RuntimeError, ValueError) as err:
-        raise ValueError(f"cannot read OpenEXR file {path!r}: {err}") from err
+        told = " ".join(said.getvalue().split())
+        raise ValueError(f"cannot read OpenEXR file {path!r}: {err}" + (f" ({told})" if told else "")) from err
     sys.stderr.write(said.getvalue())
     return header, channels, parts
+
+
+_stdout_lock = threading.Lock()
 
 
 def read_exr_header(path: str | os.PathLike) -> dict:
