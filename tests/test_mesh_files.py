@@ -82,6 +82,26 @@ def test_gltf_geometry_trimesh_would_misread_is_refused(tmp_path: Path, primitiv
 
 
 @pytest.mark.skipif(importlib.util.find_spec("DracoPy") is not None, reason="DracoPy decodes Draco here")
+def test_malformed_or_unplaced_gltf_content_is_left_to_trimesh(tmp_path: Path) -> None:
+    # A fan in a mesh no node places is not loaded, and a malformed extension list is trimesh's to
+    # judge (it loads this file): neither is refused by the checks.
+    path = write_glb(tmp_path / "odd.glb", {"mode": 4, "indices": 2}, None, [{"name": "x"}])
+    document = json.loads(path.read_bytes()[20 : 20 + struct.unpack_from("<I", path.read_bytes(), 12)[0]])
+    assert document["extensionsRequired"] == [{"name": "x"}]
+    assert len(ta.Scene.from_file(path).faces) == 3
+    unplaced = write_glb(tmp_path / "unplaced.glb", {"mode": 4, "indices": 2})
+    data = bytearray(unplaced.read_bytes())
+    length = struct.unpack_from("<I", data, 12)[0]
+    document = json.loads(data[20 : 20 + length])
+    document["meshes"].append({"name": "spare", "primitives": [{"attributes": {"POSITION": 1}, "mode": 6}]})
+    text = json.dumps(document).encode()
+    text += b" " * (-len(text) % 4)
+    rest = bytes(data[20 + length :])
+    body = struct.pack("<II", len(text), 0x4E4F534A) + text + rest
+    unplaced.write_bytes(struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body)
+    assert len(ta.Scene.from_file(unplaced).faces) == 3
+
+
 def test_draco_without_a_decoder_is_refused(tmp_path: Path) -> None:
     path = write_glb(tmp_path / "draco.glb", {"mode": 4}, None, ["KHR_draco_mesh_compression"])
     with pytest.raises(ValueError, match="KHR_draco_mesh_compression.*DracoPy"):
@@ -92,13 +112,28 @@ def test_an_obj_face_with_vertex_index_zero_is_refused(tmp_path: Path) -> None:
     # OBJ indices count from 1: trimesh read "f 1 3 0" as a degenerate triangle, and half of the
     # quad went missing (E 2.27 instead of 1.40, exit 0).
     vertices = "v -1 -1 1\nv 1 -1 1\nv 1 1 1\nv -1 1 1\nv 0 0 0\n"
-    for face in ("f 1 3 0", "f 0/1/1 2/2/2 3/3/3", "f 1//1 3//1\t0//1"):
+    for face in ("f 1 3 0", "f 0/1/1 2/2/2 3/3/3", "f 1//1 3//1\t0//1", "f 1 3 00", "f 1 3 -0", "f 1 3 \\\n0", "f 1 3 0\r"):
         (tmp_path / "zero.obj").write_text(vertices + "f 1 2 3\n" + face + "\n")
         with pytest.raises(ValueError, match=r"zero\.obj.*vertex index 0"):
             ta.Scene.from_file(tmp_path / "zero.obj")
     # Zeros elsewhere are fine: coordinates, texture and normal indices, comments.
-    (tmp_path / "fine.obj").write_text(vertices + "# f 1 2 0\nvt 0 0\nvn 0 0 1\nf 1/1/1 2/1/1 3/1/1\nf 1//1 3//1 4//1\n")
-    assert len(ta.Scene.from_file(tmp_path / "fine.obj").faces) == 2
+    (tmp_path / "fine.obj").write_text(vertices + "# f 1 2 0\nvt 0 0\nvn 0 0 1\nf 1/1/1 2/1/1 3/1/1\nf 1//1 3//1 4//1\nf -1 -2 -3")
+    assert len(ta.Scene.from_file(tmp_path / "fine.obj").faces) == 3
+
+
+
+def test_a_long_obj_is_checked_in_chunks_of_whole_lines(tmp_path: Path, monkeypatch) -> None:
+    from torch_affinity.io import meshes
+
+    monkeypatch.setattr(meshes, "_CHUNK", 7)  # (shorter than a line: chunks grow to whole lines)
+    vertices = "v -1 -1 1\nv 1 -1 1\nv 1 1 1\nv -1 1 1\n"
+    faces = "".join(f"f {1 + k % 2} {2 + k % 2} {3 + k % 2}\n" for k in range(100))
+    (tmp_path / "long.obj").write_text(vertices + faces)
+    assert len(ta.Scene.from_file(tmp_path / "long.obj").faces) == 100
+    for tail in ("f 1 2 0\n", "f 1 2 0", "f 1 2 \\\n 0\n"):
+        (tmp_path / "long.obj").write_text(vertices + faces + tail)
+        with pytest.raises(ValueError, match="has a vertex index 0"):
+            ta.Scene.from_file(tmp_path / "long.obj")
 
 
 def test_a_text_mesh_that_is_not_utf8_loads(tmp_path: Path) -> None:

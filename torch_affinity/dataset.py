@@ -60,6 +60,7 @@ from typing import Any
 
 from .camera import PinholeCamera
 from .io.atomic import write_bytes_atomic
+from .io.meshes import gltf_document
 from .scenefile import SceneDescription, load_scene_file
 from .validation import MAX_IMAGE_SIDE, check_int, check_vector
 
@@ -236,13 +237,7 @@ def input_digest(path: str | os.PathLike) -> str:
 def _gltf_uris(path: Path) -> list[str]:
     """The external files (``uri`` of ``buffers`` and ``images``, not ``data:`` URIs) a ``.gltf``
     file names; none if it cannot be read as JSON."""
-    try:
-        with open(path, encoding="utf-8") as fh:
-            data = json.load(fh)
-    except (OSError, ValueError):
-        return []
-    if not isinstance(data, dict):
-        return []
+    data = gltf_document(path) or {}
     entries = [e for key in ("buffers", "images") if isinstance(data.get(key), list) for e in data[key]]
     return [e["uri"] for e in entries if isinstance(e, dict) and isinstance(e.get("uri"), str) and not e["uri"].startswith("data:")]
 

@@ -16,17 +16,21 @@ import struct
 
 import numpy as np
 
-__all__ = ["check_mesh_file"]
+__all__ = ["check_mesh_file", "gltf_document"]
 
 _GLB_MAGIC = 0x46546C67  # "glTF"
 _GLB_JSON = 0x4E4F534A  # "JSON"
 _TRIANGLE_FAN = 6
-_TRIANGLE_MODES = (4, 5, _TRIANGLE_FAN)
-_FLOAT = 5126  # (accessor component types 5120-5125 are integers)  # triangles, strips, fans (0-3: points and lines, no surface)
+_TRIANGLE_MODES = (4, 5, _TRIANGLE_FAN)  # triangles, strips, fans (0-3: points and lines, no surface)
+_FLOAT = 5126  # (accessor component types 5120-5125 are integers)
+_CHUNK = 1 << 24
+"""Bytes of OBJ text checked at a time (whole lines): the check's memory stays a few times this."""
+
 
 def check_mesh_file(path: str | os.PathLike) -> None:
     """Refuse a ``.glb``/``.gltf`` or ``.obj`` file whose triangles trimesh would drop or misplace
-    (see the module's docstring); other files and formats pass.
+    (see the module's docstring); other files and formats pass, and so does a file these checks
+    cannot parse (trimesh then says what is wrong with it).
 
     Raises:
         ValueError: naming the file and what in it cannot be read faithfully.
@@ -34,52 +38,88 @@ def check_mesh_file(path: str | os.PathLike) -> None:
     path = os.fspath(path)
     suffix = os.path.splitext(path)[1].lower()
     if suffix in (".glb", ".gltf"):
-        document = _gltf_document(path, suffix)
+        document = gltf_document(path)
         if document is not None:
-            _check_gltf(path, document)
+            try:
+                _check_gltf(path, document)
+            except (TypeError, AttributeError, KeyError, IndexError, RecursionError):  # (a malformed document)
+                pass
     elif suffix == ".obj":
-        with open(path, "rb") as fh:
-            line = _obj_face_with_index_zero(fh.read())
+        line = _obj_face_with_index_zero(path)
         if line is not None:
             raise ValueError(f"{path}: face {line!r} has a vertex index 0 (OBJ indices count from 1; negative ones from the end)")
 
 
-def _obj_face_with_index_zero(data: bytes) -> str | None:
-    """The first face line (``f ...``) of OBJ text with a vertex index 0, or None.
+def _obj_face_with_index_zero(path: str) -> str | None:
+    """The first face line (``f ...``) of an OBJ file with a vertex index of value 0 (``0``,
+    ``00``, ``-0``), or None.
 
-    Vectorised over the bytes (0.4 s for 80 MB, against 4 s for trimesh's own
-    parse): the tokens ``0`` after a blank and before a separator, then the lines they are on.
+    Vectorised over the bytes, in chunks of whole lines (about 1 s for 100 MB, against 6 s for
+    trimesh's own parse): the zeros that end a token and follow a blank, a sign or a zero, on
+    face lines; then each such token, walked back to its blank.
     """
-    a = np.frombuffer(data + b"\n", np.uint8)
-    blank = (a[:-2] == ord(" ")) | (a[:-2] == ord("\t"))
-    after = a[2:]
-    ends = (after == ord("/")) | (after == ord(" ")) | (after == ord("\t")) | (after == ord("\r")) | (after == ord("\n"))
-    zeros = np.flatnonzero(blank & (a[1:-1] == ord("0")) & ends) + 1  # (positions of the 0s)
-    if len(zeros) == 0:
+    rest = b""
+    with open(path, "rb") as fh:
+        while True:
+            block = fh.read(_CHUNK)
+            text = rest + block
+            cut = _last_line_end(text) if block else len(text)
+            chunk, rest = text[:cut], text[cut:]
+            if b"\\\n" in chunk or b"\\\r\n" in chunk:  # line continuations: a face may go on below
+                chunk = chunk.replace(b"\\\r\n", b" ").replace(b"\\\n", b" ")
+            found = _zero_index_in(chunk)
+            if found is not None or not block:
+                return found
+
+
+def _last_line_end(text: bytes) -> int:
+    """The end of the last whole line of ``text`` that a backslash does not continue (0: none)."""
+    end = len(text)
+    while True:
+        end = text.rfind(b"\n", 0, end)
+        if end < 0:
+            return 0
+        if not text[:end].rstrip(b"\r").endswith(b"\\"):
+            return end + 1
+
+
+def _zero_index_in(chunk: bytes) -> str | None:
+    a = np.frombuffer(chunk + b"\n\n", np.uint8)  # (a line's first two bytes exist for every line start)
+    starts = np.concatenate(([0], np.flatnonzero(a[: len(chunk)] == ord("\n")) + 1))
+    faces = (a[starts] == ord("f")) & ((a[starts + 1] == ord(" ")) | (a[starts + 1] == ord("\t")))
+    if not faces.any():
         return None
-    line_starts = np.concatenate(([0], np.flatnonzero(a == ord("\n")) + 1))
-    starts = line_starts[np.searchsorted(line_starts, zeros, side="right") - 1]
-    for start, zero in zip(starts.tolist(), zeros.tolist()):
-        line = data[start:zero].lstrip()  # up to the 0
-        if line[:2] in (b"f ", b"f\t") and b"#" not in line:
-            end = data.find(b"\n", zero)
-            return data[start : end if end >= 0 else len(data)].decode("utf-8", "replace").strip()
+    nxt, prev = a[2:], a[:-2]  # (around each byte of a[1:-1])
+    ends = (nxt == ord("/")) | (nxt == ord(" ")) | (nxt == ord("\t")) | (nxt == ord("\r")) | (nxt == ord("\n"))
+    before = (prev == ord(" ")) | (prev == ord("\t")) | (prev == ord("0")) | (prev == ord("-")) | (prev == ord("+"))
+    zeros = np.flatnonzero((a[1:-1] == ord("0")) & ends & before) + 1
+    zeros = zeros[faces[np.searchsorted(starts, zeros, side="right") - 1]]
+    for zero in zeros.tolist():
+        k = zero
+        while chunk[k - 1 : k] == b"0":
+            k -= 1
+        if chunk[k - 1 : k] in (b"-", b"+"):
+            k -= 1
+        start = chunk.rfind(b"\n", 0, zero) + 1
+        if chunk[k - 1 : k] in (b" ", b"\t") and b"#" not in chunk[start:zero]:
+            end = chunk.find(b"\n", zero)
+            return chunk[start : end if end >= 0 else len(chunk)].decode("utf-8", "replace").strip()
     return None
 
 
-def _gltf_document(path: str, suffix: str) -> dict | None:
-    """The JSON document of a glTF file, or None when it cannot be read (trimesh then says why)."""
+def gltf_document(path: str | os.PathLike) -> dict | None:
+    """The JSON document of a ``.gltf`` or ``.glb`` file, or None when it cannot be read as one."""
+    path = os.fspath(path)
     try:
         with open(path, "rb") as fh:
             data = fh.read()
-        if suffix == ".glb":
-            magic, _, _ = struct.unpack_from("<III", data, 0)
+        if data[:4] == struct.pack("<I", _GLB_MAGIC):
             length, kind = struct.unpack_from("<II", data, 12)
-            if magic != _GLB_MAGIC or kind != _GLB_JSON:
+            if kind != _GLB_JSON:
                 return None
             data = data[20 : 20 + length]
         document = json.loads(data)
-    except (OSError, ValueError, struct.error):
+    except (OSError, ValueError, struct.error, RecursionError):
         return None
     return document if isinstance(document, dict) else None
 
@@ -90,13 +130,15 @@ def _check_gltf(path: str, document: dict) -> None:
     if importlib.util.find_spec("DracoPy") is None:
         undecodable.add("KHR_draco_mesh_compression")
     for name in required if isinstance(required, list) else []:
-        if name in undecodable:
+        if isinstance(name, str) and name in undecodable:
             hint = " (install DracoPy to read it)" if name == "KHR_draco_mesh_compression" else ""
             raise ValueError(f"{path}: its geometry is compressed with {name}, which trimesh cannot decode here{hint}: re-export it uncompressed")
     accessors = document.get("accessors") if isinstance(document.get("accessors"), list) else []
     meshes = document.get("meshes") if isinstance(document.get("meshes"), list) else []
+    nodes = document.get("nodes") if isinstance(document.get("nodes"), list) else []
+    placed = {node.get("mesh") for node in nodes if isinstance(node, dict)}  # (a mesh no node places is not loaded)
     for m, mesh in enumerate(meshes):
-        if not isinstance(mesh, dict) or not isinstance(mesh.get("primitives"), list):
+        if m not in placed or not isinstance(mesh, dict) or not isinstance(mesh.get("primitives"), list):
             continue
         name = f"mesh {mesh['name']!r}" if isinstance(mesh.get("name"), str) else f"mesh {m}"
         for k, primitive in enumerate(mesh["primitives"]):
