@@ -512,7 +512,7 @@ def test_engine_choice() -> None:
         ta.gather_irradiance(None, pos, nrm, power, 8, engine="native")
     # A one-sample mixture with the cosine sampler first is none of "multi-ray, user-defined
     # sampler or rating" (the message before): it says which mixtures the loop runs.
-    with pytest.raises(ValueError, match="native engine cannot run MixtureSampler: .* map technique first and the cosine sampler second"):
+    with pytest.raises(ValueError, match="native engine cannot run MixtureSampler: .* of one map with the map technique first and the cosine sampler second"):
         ta.gather_irradiance(None, pos, nrm, ta.MixtureSampler(ta.CosineSampler(env), ta.ProductSampler(env), 0.5), 8, engine="native")
     with pytest.raises(ValueError, match="engine must be one of .native., .torch., got .gpu."):
         ta.gather_irradiance(None, pos, nrm, ta.CosineSampler(env), 8, engine="gpu")
@@ -613,6 +613,7 @@ def test_kernel_constants_are_the_references() -> None:
     assert kernels.MIX_TOP == 1.0 - 2.0**-53  # samplers.mixture._split's clamp
 
 
+@pytest.mark.slow
 def test_warmup_compiles_every_kind_of_gather(room, monkeypatch, capsys) -> None:
     """After ``python -m torch_affinity warmup``, no gather of any sampler, rule, budget or map
     size and no render compiles a version of the native engine it did not make (a kind missing

@@ -261,8 +261,7 @@ def test_triangle_errors_follow_tilt_and_extent() -> None:
         (torch.zeros(3, 3), torch.tensor([[0.0, 0, 1], [0, 0, 1], [float("nan"), 0, 1]]), "normals\\[2\\] is not finite"),
         (torch.tensor([[0.0, 0, 0], [float("inf"), 0, 0]]), torch.ones(2, 3), "positions\\[1\\] is not finite"),
         (np.float64(0.0), torch.ones(1, 3), r"positions must have shape \(P, 3\), got \(\)"),  # (reported as (1,) before)
-        pytest.param(np.zeros((1, 3), np.longdouble), torch.ones(1, 3), "positions has dtype float128, which torch cannot hold",
-                     marks=pytest.mark.skipif(np.dtype(np.longdouble).itemsize <= 8, reason="long double is double here")),
+        (np.zeros((1, 3), np.longdouble), torch.ones(1, 3), f"positions has dtype {np.dtype(np.longdouble)}, which torch cannot hold"),
     ],
 )
 def test_bad_points_are_named(positions, normals, message) -> None:

@@ -531,7 +531,7 @@ def main(argv: list[str] | None = None) -> int:
         commands = {"gather": _run_gather, "example": _run_example, "render": _run_render, "generate": _run_generate, "warmup": _run_warmup}
         return commands[args.command](args)
     except KeyboardInterrupt:  # (only generate keeps what it finished; the others write all or nothing)
-        what = "rerun the same command to resume" if args.command == "generate" else "nothing was written"
+        what = {"generate": "rerun the same command to resume", "warmup": "the versions compiled so far are cached"}.get(args.command, "nothing was written")
         print(f"interrupted; {what}", file=sys.stderr)
         return 130
     except (ValueError, FileNotFoundError, OSError, RuntimeError, MemoryError) as err:

@@ -212,8 +212,8 @@ def _gather_ordered(
     if engine == "native" and not runs_natively:
         raise ValueError(
             f"the native engine cannot run {type(sampler).__name__}: it runs the environment, product and cosine samplers and their "
-            "one-sample mixtures with the map technique first and the cosine sampler second, bare or under an AffinitySampler with the "
-            "default rating (not multi-ray estimators, user-defined samplers or ratings); use engine='torch'"
+            "one-sample mixtures of one map with the map technique first and the cosine sampler second, bare or under an AffinitySampler "
+            "on its base's map with the default rating (not multi-ray estimators, user-defined samplers or ratings); use engine='torch'"
         )
     if engine != "torch" and runs_natively:
         origins = offset_origins(positions, normals, ray_epsilon, scene)

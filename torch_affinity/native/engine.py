@@ -244,7 +244,7 @@ def _announce_compilation(args: tuple) -> None:
     except Exception:  # (Numba's cache index is not public: if it changes, no message)
         return
     if types not in cached:
-        message = ("compiling the native engine for this kind of gather (first time on this machine, 10-30 s; cached for later runs; "
+        message = ("compiling the native engine for this kind of gather (first time on this machine, 20-30 s; cached for later runs; "
                    "`python -m torch_affinity warmup` compiles every kind at once)")
         print(f"torch_affinity: {message}", file=sys.stderr)
 
