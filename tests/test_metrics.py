@@ -392,3 +392,14 @@ def test_relative_luminance_errors_of_a_black_reference_are_finite() -> None:
     assert torch.equal(relative_luminance_errors(black, black), torch.zeros(4, dtype=torch.float64))
     err = relative_luminance_errors(torch.ones(4, 3), black)  # no scale: the squared difference
     torch.testing.assert_close(err, torch.ones(4, dtype=torch.float64))
+
+
+def test_extreme_values_give_numbers_not_nan() -> None:
+    # Reinhard of a value that overflows in its dtype (or of Inf) is 1, not inf / inf = NaN; the
+    # relative MSE of radiances beyond 1e154 no longer squares them (inf / inf before).
+    assert tonemap(torch.tensor([float("inf")])).item() == 1.0
+    assert tonemap(torch.tensor([40000.0], dtype=torch.float16), exposure=2.0).item() == 1.0
+    assert tonemap(torch.tensor([1e30]), exposure=1e9).item() == 1.0
+    assert torch.equal(tonemap(torch.tensor([0.0, 1.0, 3.0])), torch.tensor([0.0, 0.5, 0.75]))  # (finite values as before)
+    ref = torch.full((4, 4, 3), 1e200, dtype=torch.float64)
+    assert relative_mse(2 * ref, ref).item() == pytest.approx(1.0, rel=1e-12)

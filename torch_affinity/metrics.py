@@ -128,8 +128,8 @@ def tonemap(x: torch.Tensor, kind: str = "reinhard", exposure: float = 1.0) -> t
     if not (math.isfinite(exposure) and exposure > 0):
         raise ValueError(f"exposure must be positive and finite, got {exposure}")
     v = (x * exposure).clamp_min(0.0)
-    if kind == "reinhard":
-        return v / (1.0 + v)
+    if kind == "reinhard":  # (a value that overflows, or Inf, maps to 1: inf / inf would be NaN)
+        return torch.where(torch.isinf(v), 1.0, v / (1.0 + v)).to(v.dtype)
     if kind == "log":
         return torch.log1p(v)
     return v.clamp_max(1.0)
@@ -197,7 +197,8 @@ def relative_mse(img: torch.Tensor, ref: torch.Tensor, eps: float = 1e-2) -> tor
     if not (math.isfinite(eps) and eps > 0):
         raise ValueError(f"eps must be positive and finite, got {eps}")
     a, b, batched = _pair(img, ref)
-    return _out(((a - b) ** 2 / (b * b + eps)).mean(dim=(1, 2, 3)), batched)
+    # (a - b) / sqrt(b^2 + eps), squared: no square of a radiance, which overflows beyond 1e154
+    return _out((((a - b) / torch.hypot(b, torch.tensor(math.sqrt(eps), dtype=b.dtype))) ** 2).mean(dim=(1, 2, 3)), batched)
 
 
 def relative_luminance_errors(estimate: torch.Tensor, reference: torch.Tensor, dark: float = 1e-2) -> torch.Tensor:
