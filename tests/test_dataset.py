@@ -119,6 +119,19 @@ def test_regenerate_one_item_alone_is_bit_identical(reference, tmp_path: Path) -
         assert (tmp_path / "again.exr").read_bytes() == (out / entry["path"]).read_bytes()
 
 
+def test_regenerate_refuses_entries_that_leave_the_dataset(reference, tmp_path: Path) -> None:
+    # An entry's path was written under out_dir without the containment check generate makes:
+    # "../../escaped.exr" landed outside it; an unknown kind was taken too.
+    out, manifest = reference
+    entry = dict(manifest.items[0])
+    for bad in ("../../escaped.exr", str(tmp_path / "absolute.exr")):
+        with pytest.raises(ValueError, match="leads out of the dataset"):
+            regenerate_item({**entry, "path": bad}, out)
+    with pytest.raises(ValueError, match="kind must be 'noisy' or 'target', got 'bogus'"):
+        regenerate_item({**entry, "kind": "bogus"}, out)
+    assert not (tmp_path / "absolute.exr").exists() and not (out.parent.parent / "escaped.exr").exists()
+
+
 def test_interrupted_run_resumes_without_redoing(assets: Path, reference, tmp_path: Path, monkeypatch) -> None:
     ref_out, ref_manifest = reference
     out = tmp_path / "out"

@@ -459,11 +459,14 @@ def _render_task(item: Item, out_dir: str) -> str:
 
 def _item_from_entry(entry: dict[str, Any]) -> Item:
     try:
-        return Item(scene_file=entry["scene_file"], scene=entry["scene"], view=entry["view"], kind=entry["kind"],
+        item = Item(scene_file=entry["scene_file"], scene=entry["scene"], view=entry["view"], kind=entry["kind"],
                     rays=int(entry["rays"]), seed=int(entry["seed"]), camera=dict(entry["camera"]), path=entry["path"],
                     inputs=str(entry.get("inputs", "")))
     except (KeyError, TypeError) as err:
         raise ValueError(f"not a manifest entry (missing or bad field {err})") from None
+    if item.kind not in ("noisy", "target"):
+        raise ValueError(f"not a manifest entry: kind must be 'noisy' or 'target', got {item.kind!r}")
+    return item
 
 
 def regenerate_item(entry: dict[str, Any], out_dir: str | os.PathLike, path: str | os.PathLike | None = None) -> str:
@@ -475,10 +478,13 @@ def regenerate_item(entry: dict[str, Any], out_dir: str | os.PathLike, path: str
         path: ... unless ``path`` is given: then the file is written there instead.
 
     Raises:
-        ValueError: ``entry`` is not a manifest entry.
+        ValueError: ``entry`` is not a manifest entry, or its path leads out of ``out_dir``.
     """
     item = _item_from_entry(entry)
     if path is None:
+        root = Path(out_dir).resolve()
+        if not isinstance(item.path, str) or not _inside(root, root / item.path):  # (as generate: never trusted to stay inside)
+            raise ValueError(f"not a manifest entry of {out_dir}: its path {item.path!r} leads out of the dataset")
         return render_item(item, os.fspath(out_dir))
     path = Path(path).resolve()
     return render_item(dataclasses.replace(item, path=path.name), str(path.parent))
