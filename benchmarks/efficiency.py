@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import math
 import os
 import threading
 import time
@@ -61,11 +62,20 @@ def samplers(env: ta.EnvironmentMap, candidate_cost: float, product_fraction: fl
         "affinity(product)": ta.AffinitySampler(product, candidate_cost=candidate_cost),
         "affinity(product-mis)": ta.AffinitySampler(product_mis, candidate_cost=candidate_cost),
         "affinity(env) group": ta.AffinitySampler(env_s, candidate_cost=candidate_cost, share="group", share_size=share_size),
-        "affinity(env) equal-area": ta.AffinitySampler(env_s, candidate_cost=candidate_cost, cells="equal-area"),
+        **_equal_area(env_s, candidate_cost),
         "affinity(env) pilot": ta.AffinitySampler(env_s, candidate_cost=candidate_cost, share="pilot", share_size=share_size),
         "affinity(mis) group": ta.AffinitySampler(mis, candidate_cost=candidate_cost, share="group", share_size=share_size),
         "affinity(product) group": ta.AffinitySampler(product, candidate_cost=candidate_cost, share="group", share_size=share_size),
     }
+
+
+def _equal_area(env_s: ta.EnvironmentSampler, candidate_cost: float) -> dict:
+    """The equal-area sampler, or nothing on a map whose width does not allow its cells (a map of
+    yours may have any width: the row is left out, as the command's own gather would refuse it)."""
+    try:
+        return {"affinity(env) equal-area": ta.AffinitySampler(env_s, candidate_cost=candidate_cost, cells="equal-area")}
+    except ValueError:
+        return {}
 
 
 BASE_OF = {
@@ -146,12 +156,28 @@ def reference(scene: ta.Scene | None, pos: torch.Tensor, nrm: torch.Tensor, env:
     return 0.5 * (halves[0] + halves[1]), 0.25 * (l1 - l2) ** 2, name
 
 
+def efficiency_ratio(num: torch.Tensor | float, den: torch.Tensor | float) -> torch.Tensor:
+    """``num / den`` of two costs (relative MSE x time or traced rays), each an estimate that may
+    fall to 0 or below (the reference's variance is taken off the errors): inf where only ``den``
+    does (that sampler's error is below what the reference can measure), 0 where only ``num``
+    does, NaN where both do (nothing to compare: a black reference, say)."""
+    num, den = torch.as_tensor(num, dtype=torch.float64), torch.as_tensor(den, dtype=torch.float64)
+    ratio = num / den.clamp_min(1e-300)
+    ratio = torch.where(den <= 0, torch.inf, torch.where(num <= 0, 0.0, ratio))
+    return torch.where((den <= 0) & (num <= 0), torch.nan, ratio)
+
+
 def bootstrap_ratio(err_a: torch.Tensor, t_a: float, err_b: torch.Tensor, t_b: float, n: int = 2000, seed: int = 0) -> tuple[float, float]:
-    """95% interval of ``(mean err_b * t_b) / (mean err_a * t_a)`` resampling points jointly."""
+    """95% interval of ``(mean err_b * t_b) / (mean err_a * t_a)`` resampling points jointly
+    (:func:`efficiency_ratio` of each resample; an end is inf when more than 2.5% of the
+    resamples put a's error at or below 0, NaN when there is nothing to compare)."""
     g = torch.Generator().manual_seed(seed)
     idx = torch.randint(0, err_a.numel(), (n, err_a.numel()), generator=g)
-    ratio = (err_b[idx].mean(1) * t_b) / (err_a[idx].mean(1) * t_a).clamp_min(1e-300)
-    lo, hi = torch.quantile(ratio, torch.tensor([0.025, 0.975], dtype=ratio.dtype))
+    ratio = efficiency_ratio(err_b[idx].mean(1) * t_b, err_a[idx].mean(1) * t_a)
+    if torch.isnan(ratio).all():
+        return float("nan"), float("nan")
+    ratio = ratio[~torch.isnan(ratio)]
+    lo, hi = torch.quantile(ratio, torch.tensor([0.025, 0.975], dtype=ratio.dtype), interpolation="nearest")
     return float(lo), float(hi)
 
 
@@ -213,10 +239,12 @@ def run(args: argparse.Namespace) -> dict:
                     "candidates_per_point": acc["cands"] / args.seeds / len(pos),
                 }
             for label, base in BASE_OF.items():
+                if label not in row:  # (equal-area cells on a map whose width does not allow them)
+                    continue
                 a, b = row[label], row[base]
-                a["efficiency_ratio_equal_time"] = (b["rel_mse"] * b["seconds"]) / (a["rel_mse"] * a["seconds"])
+                a["efficiency_ratio_equal_time"] = float(efficiency_ratio(b["rel_mse"] * b["seconds"], a["rel_mse"] * a["seconds"]))
                 a["ci95_equal_time"] = bootstrap_ratio(a["err"], a["seconds"], b["err"], b["seconds"])
-                a["efficiency_ratio_equal_traced"] = (b["rel_mse"] * b["traced_per_point"]) / (a["rel_mse"] * a["traced_per_point"])
+                a["efficiency_ratio_equal_traced"] = float(efficiency_ratio(b["rel_mse"] * b["traced_per_point"], a["rel_mse"] * a["traced_per_point"]))
                 a["ci95_equal_traced"] = bootstrap_ratio(a["err"], a["traced_per_point"], b["err"], b["traced_per_point"])
                 # The distribution over points of the gain at equal traced rays, from each point's
                 # own variance estimate (steadier per point than its squared error): worst decile, median.
@@ -226,15 +254,24 @@ def run(args: argparse.Namespace) -> dict:
                 a["point_gain_equal_traced_p10_p50"] = [float(q) for q in quantiles]
             mis = row["mis"]
             for v in row.values():
-                v["vs_mis_equal_time"] = (mis["rel_mse"] * mis["seconds"]) / (v["rel_mse"] * v["seconds"])
+                v["vs_mis_equal_time"] = float(efficiency_ratio(mis["rel_mse"] * mis["seconds"], v["rel_mse"] * v["seconds"]))
                 v["ci95_vs_mis"] = bootstrap_ratio(v["err"], v["seconds"], mis["err"], mis["seconds"])
             for v in row.values():
-                v["efficiency"] = 1.0 / (v["rel_mse"] * v["seconds"])
+                v["efficiency"] = float(efficiency_ratio(1.0, v["rel_mse"] * v["seconds"]))
                 del v["err"], v["variance_x_traced"]
             table["runs"][str(budget)] = row
         results["scenes"][name] = table
         print_scene(name, table)
     return results
+
+
+def times(ratio: float, width: int = 0) -> str:
+    """A ratio as ``1.23x`` (``n/a`` when there is nothing to compare)."""
+    return ("n/a" if math.isnan(ratio) else f"{ratio:.2f}x").rjust(width)
+
+
+def interval(lo: float, hi: float) -> str:
+    return "[n/a]" if math.isnan(lo) else f"[{lo:.2f}, {hi:.2f}]"
 
 
 def print_scene(name: str, table: dict) -> None:
@@ -250,15 +287,12 @@ def print_scene(name: str, table: dict) -> None:
           f"{'/mis @time [95% CI]':<23} {'eff/base @time [95% CI]':<26} {'@traced [95% CI]':<24}")
     for budget, row in table["runs"].items():
         for label, v in row.items():
-            lo, hi = v["ci95_vs_mis"]
-            extra = f"{v['vs_mis_equal_time']:6.2f}x [{lo:.2f}, {hi:.2f}]".ljust(24)
+            extra = f"{times(v['vs_mis_equal_time'], 7)} {interval(*v['ci95_vs_mis'])}".ljust(24)
             if "efficiency_ratio_equal_time" in v:
-                lo, hi = v["ci95_equal_time"]
-                lo2, hi2 = v["ci95_equal_traced"]
                 p10, p50 = v["point_gain_equal_traced_p10_p50"]
-                extra += (f"{v['efficiency_ratio_equal_time']:5.2f}x [{lo:.2f}, {hi:.2f}]".ljust(26)
-                         + f" {v['efficiency_ratio_equal_traced']:5.2f}x [{lo2:.2f}, {hi2:.2f}]".ljust(24)
-                         + f"  points p10 {p10:.2f}x p50 {p50:.2f}x")
+                extra += (f"{times(v['efficiency_ratio_equal_time'], 6)} {interval(*v['ci95_equal_time'])}".ljust(26)
+                          + f" {times(v['efficiency_ratio_equal_traced'], 6)} {interval(*v['ci95_equal_traced'])}".ljust(24)
+                          + f"  points p10 {p10:.2f}x p50 {p50:.2f}x")
             print(f"{budget:>6} {label:<21} {v['rel_mse']:9.3g} {v['seconds']:7.3f} {v['traced_per_point']:7.1f} {v['candidates_per_point']:6.0f}  {extra}")
 
 

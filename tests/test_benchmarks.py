@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 
 import pytest
+import torch
 
 from conftest import REPO
 
@@ -94,3 +96,20 @@ def test_efficiency_benchmark_measures_your_own_files(tmp_path, capsys) -> None:
     (tmp_path / "lines.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nl 1 2\n")
     with pytest.raises(ValueError, match="lines.obj: mesh is empty"):
         from_files(files[1], files[3], str(tmp_path / "lines.obj"))
+
+
+def test_efficiency_ratios_of_errors_at_or_below_zero() -> None:
+    # The errors are estimates with the reference's variance taken off: they may be 0 or below.
+    # A black reference divided 0 by 0 (ZeroDivisionError), and resamples whose mean error fell
+    # below 0 gave intervals of +-1e290.
+    eff = load_benchmark("efficiency")
+    assert float(eff.efficiency_ratio(2.0, 1.0)) == 2.0 and float(eff.efficiency_ratio(1.0, 0.0)) == float("inf")
+    assert float(eff.efficiency_ratio(-1.0, 1.0)) == 0.0 and math.isnan(float(eff.efficiency_ratio(0.0, 0.0)))
+    same = torch.linspace(-0.5, 1.5, 64, dtype=torch.float64)  # a mean of 0.5, resamples on both sides of 0 rarely
+    lo, hi = eff.bootstrap_ratio(same, 1.0, same, 2.0)
+    assert lo == hi == 2.0  # the same errors: the ratio of the times, in every resample
+    noisy = torch.tensor([-1.0] * 31 + [1.0] * 33, dtype=torch.float64)  # a mean near 0: some resamples at or below it
+    lo, hi = eff.bootstrap_ratio(noisy, 1.0, torch.ones(64, dtype=torch.float64), 1.0)
+    assert 0 <= lo < 1e6 and hi == float("inf")
+    assert all(math.isnan(v) for v in eff.bootstrap_ratio(torch.zeros(8, dtype=torch.float64), 1.0, torch.zeros(8, dtype=torch.float64), 1.0))
+    assert eff.times(float("nan")) == "n/a" and eff.times(1.234) == "1.23x"
