@@ -58,9 +58,10 @@ def test_efficiency_benchmark_runs_and_triangles_change_no_answer(tmp_path, caps
     for label, row in plain.items():
         for key in ("rel_mse", "traced_per_point", "candidates_per_point"):
             assert row[key] == split[label][key], (label, key)
-        if label in efficiency.BASE_OF:
-            assert row["efficiency_ratio_equal_traced"] == split[label]["efficiency_ratio_equal_traced"]
-            assert row["efficiency_ratio_equal_time"] > 0
+        if label in efficiency.BASE_OF:  # (n/a where both errors, the reference's variance taken off, are at or below 0)
+            a, b = row["efficiency_ratio_equal_traced"], split[label]["efficiency_ratio_equal_traced"]
+            assert a == b or (math.isnan(a) and math.isnan(b)), (label, a, b)
+            assert math.isnan(row["efficiency_ratio_equal_time"]) or row["efficiency_ratio_equal_time"] >= 0
 
 
 def test_efficiency_benchmark_measures_your_own_files(tmp_path, capsys) -> None:
