@@ -403,3 +403,11 @@ def test_extreme_values_give_numbers_not_nan() -> None:
     assert torch.equal(tonemap(torch.tensor([0.0, 1.0, 3.0])), torch.tensor([0.0, 0.5, 0.75]))  # (finite values as before)
     ref = torch.full((4, 4, 3), 1e200, dtype=torch.float64)
     assert relative_mse(2 * ref, ref).item() == pytest.approx(1.0, rel=1e-12)
+
+
+def test_joint_bilateral_of_a_huge_finite_image_is_finite() -> None:
+    # Demodulation divides by albedo + eps: 1e36 / 1e-3 overflowed float32 and the image came back Inf.
+    x = torch.full((8, 8, 3), 1e36)
+    out = joint_bilateral(x, torch.zeros(8, 8, 3), torch.zeros(8, 8, 3))
+    assert out.dtype == torch.float32 and torch.isfinite(out).all()
+    assert torch.allclose(out, x, rtol=1e-6)

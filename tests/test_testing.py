@@ -387,3 +387,9 @@ def test_variance_ratio_matches_exact_f_test():
         # Normal approximation of log F: the z-scores agree closely for large n.
         assert res.z.item() == pytest.approx(stats.norm.ppf(exact), abs=0.06)
         assert res.p_value.item() == pytest.approx(exact, rel=0.2)
+
+
+def test_a_reference_that_does_not_fit_the_estimates_is_named() -> None:
+    # torch's "expand(torch.DoubleTensor{[3]}, size=[])" before.
+    with pytest.raises(ValueError, match=r"reference of shape \(3,\) does not fit estimates of shape \(50,\)"):
+        assert_unbiased(torch.rand(50, generator=torch.Generator().manual_seed(0)), torch.tensor([0.5, 0.5, 0.5]))

@@ -218,6 +218,8 @@ def joint_bilateral(
     border_type = _border(border_type)
 
     dtype = _work_dtype(noisy.dtype)
+    if demodulate and dtype != torch.float64 and float(x.abs().max()) / eps > torch.finfo(dtype).max / 16:
+        dtype = torch.float64  # (x / (albedo + eps) would overflow the working precision: 1e36 / 1e-3 is Inf in float32)
     x = x.to(dtype)
     n = n.to(device=x.device, dtype=dtype)
     a = a.to(device=x.device, dtype=dtype)

@@ -54,7 +54,11 @@ def _replicate_stats(
     ref = f64(reference)
     mean = est.mean(dim=0)
     se = est.std(dim=0, correction=1) / math.sqrt(r)
-    ref = torch.broadcast_to(ref, mean.shape)
+    try:
+        ref = torch.broadcast_to(ref, mean.shape)
+    except RuntimeError:
+        shapes = f"reference of shape {tuple(ref.shape)} does not fit estimates of shape {tuple(est.shape)}"
+        raise ValueError(f"{shapes} (a scalar, or one value per column)") from None
     return mean, se, ref, r
 
 
