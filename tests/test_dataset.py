@@ -124,12 +124,13 @@ def test_regenerate_refuses_entries_that_leave_the_dataset(reference, tmp_path: 
     # "../../escaped.exr" landed outside it; an unknown kind was taken too.
     out, manifest = reference
     entry = dict(manifest.items[0])
-    for bad in ("../../escaped.exr", str(tmp_path / "absolute.exr")):
+    escaped = f"../../{tmp_path.name}-escaped.exr"  # (a name of this test's own)
+    for bad in (escaped, str(tmp_path / "absolute.exr")):
         with pytest.raises(ValueError, match="leads out of the dataset"):
             regenerate_item({**entry, "path": bad}, out)
     with pytest.raises(ValueError, match="kind must be 'noisy' or 'target', got 'bogus'"):
         regenerate_item({**entry, "kind": "bogus"}, out)
-    assert not (tmp_path / "absolute.exr").exists() and not (out.parent.parent / "escaped.exr").exists()
+    assert not (tmp_path / "absolute.exr").exists() and not (out / escaped).exists()
 
 
 def test_interrupted_run_resumes_without_redoing(assets: Path, reference, tmp_path: Path, monkeypatch) -> None:
