@@ -195,9 +195,11 @@ def test_a_rule_changed_after_a_gather_is_the_rule_that_runs(room) -> None:
 
 @pytest.mark.parametrize("engine", ["native", "torch"])
 def test_points_nothing_can_occlude_settle_before_their_first_round(room, monkeypatch, engine: str) -> None:
-    """With settling and without sharing, a point whose rays nothing can occlude never adapts:
-    flag every point of the room (falsely: walls occlude most rays) and the affinity sampler traces
-    exactly its base's rays; sharing and adapt="always" ignore the flag."""
+    """With settling, a point whose rays nothing can occlude never adapts: flag every point of the
+    room (falsely: walls occlude most rays) and the affinity sampler traces exactly its base's
+    rays, with sharing too; adapt="always" ignores the flag. With sharing, a point settles only if
+    every point of its share group is flagged: flag all but one point of each group of 8 and
+    nothing changes."""
     from torch_affinity import torch_engine
 
     scene, p, n, env = room.scene(), room.positions, room.normals, room.env
@@ -214,14 +216,21 @@ def test_points_nothing_can_occlude_settle_before_their_first_round(room, monkey
     monkeypatch.setattr(native, "unoccludable", everything_free)
     monkeypatch.setattr(torch_engine, "unoccludable", everything_free)
     base = gather(ta.EnvironmentSampler(env))
-    flagged = gather(ta.AffinitySampler(ta.EnvironmentSampler(env)))
     assert int(honest["auto"].traced.sum()) < 0.8 * int(base.traced.sum())  # (it adapts when honest)
-    assert torch.equal(flagged.traced, base.traced) and torch.equal(flagged.candidates, base.candidates)
-    torch.testing.assert_close(flagged.irradiance, base.irradiance, rtol=1e-12, atol=0)
-    for key, sampler in (("group", ta.AffinitySampler(ta.EnvironmentSampler(env), share="group", share_size=8)),
-                         ("always", ta.AffinitySampler(ta.EnvironmentSampler(env), adapt="always"))):
-        again = gather(sampler)
-        assert torch.equal(again.traced, honest[key].traced) and torch.equal(again.irradiance, honest[key].irradiance), key
+    for sampler in (ta.AffinitySampler(ta.EnvironmentSampler(env)), ta.AffinitySampler(ta.EnvironmentSampler(env), share="group", share_size=8)):
+        flagged = gather(sampler)
+        assert torch.equal(flagged.traced, base.traced) and torch.equal(flagged.candidates, base.candidates)
+        torch.testing.assert_close(flagged.irradiance, base.irradiance, rtol=1e-12, atol=0)
+    again = gather(ta.AffinitySampler(ta.EnvironmentSampler(env), adapt="always"))
+    assert torch.equal(again.traced, honest["always"].traced) and torch.equal(again.irradiance, honest["always"].irradiance)
+
+    def all_but_one_of_each_eight(scene, origins: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+        return torch.arange(origins.shape[0]) % 8 != 3  # (in the gather's order: the spatial order's groups)
+
+    monkeypatch.setattr(native, "unoccludable", all_but_one_of_each_eight)
+    monkeypatch.setattr(torch_engine, "unoccludable", all_but_one_of_each_eight)
+    again = gather(ta.AffinitySampler(ta.EnvironmentSampler(env), share="group", share_size=8))
+    assert torch.equal(again.traced, honest["group"].traced) and torch.equal(again.irradiance, honest["group"].irradiance)
 
 
 @pytest.fixture(scope="module")

@@ -181,7 +181,7 @@ def gather_rounds(
         directions = make_sequence(sequence, sampler.dims, seed)
         origins = offset_origins(positions, normals, ray_epsilon, scene, native=False)
         settles_free = isinstance(rule, EfficiencyRule) and rule.settles_unoccludable
-        free = unoccludable(scene, origins, normals) if settles_free else None
+        free = rule.free_to_settle(unoccludable(scene, origins, normals)) if settles_free else None
         moments = Moments(P)
         traced = torch.zeros(P, dtype=torch.int64)
         pilot_rays = torch.zeros(P, dtype=torch.int64) if getattr(rule, "pilot", 0) and share else None

@@ -524,7 +524,7 @@ def run(
     settled_round = max(round_size, free_round(group, most)) if rule.params[4] >= 0 else round_size
     # Points whose rays nothing can occlude settle before their first round (EfficiencyRule.settle_unoccludable).
     if isinstance(sampler, AffinitySampler) and isinstance(sampler.rule, EfficiencyRule) and sampler.rule.settles_unoccludable:
-        free[:] = unoccludable(scene, origins, normals).numpy()
+        free[:] = sampler.rule.free_to_settle(unoccludable(scene, origins, normals)).numpy()
         if free.all():  # no map is ever used: the base's groups (in the same rounds: the same sums)
             group = max(group, min(int(group_size), P, BUFFER_RAYS // settled_round))
     # A pilot (share="pilot"): every point's first pilot_k candidates of an independent stream,

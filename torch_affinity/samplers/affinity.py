@@ -285,9 +285,21 @@ class EfficiencyRule:
     @property
     def settles_unoccludable(self) -> bool:
         """Whether points whose rays nothing can occlude settle before their first round
-        (:meth:`settle_unoccludable`): with ``adapt="auto"`` and without sharing (with sharing a
-        point's rays also teach its group)."""
-        return self.settle_after is not None and not self.share
+        (:meth:`settle_unoccludable`, of the points :meth:`free_to_settle` picks): with
+        ``adapt="auto"``."""
+        return self.settle_after is not None
+
+    def free_to_settle(self, free: torch.Tensor) -> torch.Tensor:
+        """Of the points (P,) bool, in the gather's order, whose rays nothing can occlude, those
+        that settle before their first round: all of them without sharing; with sharing, those
+        whose whole share group (``share`` consecutive points) is such, as a point's rays also
+        teach its group (a group of them alone would settle at its first check all the same:
+        no ray of it can come back dimmed, and its acceptance is 1 until then)."""
+        if not self.share or not free.numel():
+            return free
+        group = torch.arange(free.numel()) // self.share
+        occludable = torch.zeros(int(group[-1]) + 1, dtype=torch.int64).index_add_(0, group, (~free).to(torch.int64))
+        return free & (occludable[group] == 0)
 
     def settle_unoccludable(self, free: torch.Tensor) -> None:
         """Settle, before their first round, the slots (n_slots,) bool whose rays nothing can
