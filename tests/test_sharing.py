@@ -208,18 +208,18 @@ def test_pilot_rays_teach_the_group_and_are_counted() -> None:
     assert torch.equal(pilot.candidates, group.candidates)
     # The pilot draws the base sampler's first 16 candidates of the seed seed ^ SHARE_PILOT_SEED.
     alone = ta.gather_irradiance(scene, built.positions, built.normals, ta.EnvironmentSampler(built.env), 16, seed=1 ^ SHARE_PILOT_SEED)
+    assert torch.equal(pilot.pilot_traced, alone.traced)  # (counted in traced, reported apart)
     main = pilot.traced - alone.traced  # the main pass's rays, per point
     assert bool((main >= 0).all()) and bool((main <= pilot.candidates).all())
     assert main.sum() < group.traced.sum()
-    # Under an open sky nothing is rejected (every point settles): the count is exact, the main
-    # pass's rays (the base's) plus the pilot's.
+    # Under an open sky nothing can occlude any point: every share group settles from the start
+    # and draws no pilot (nobody would read its map); exactly the base's rays and estimates.
     sky = open_sky(points_per_side=8, env_height=32)
     sky_scene, env_s = sky.scene(), ta.EnvironmentSampler(sky.env)
     got = ta.gather_irradiance(sky_scene, sky.positions, sky.normals, ta.AffinitySampler(env_s, share="pilot"), 64, seed=1)
     base = ta.gather_irradiance(sky_scene, sky.positions, sky.normals, env_s, 64, seed=1)
-    pilot_only = ta.gather_irradiance(sky_scene, sky.positions, sky.normals, env_s, 16, seed=1 ^ SHARE_PILOT_SEED)
-    assert torch.equal(got.traced, base.traced + pilot_only.traced)
-    assert torch.equal(got.candidates, base.candidates)
+    assert torch.equal(got.traced, base.traced) and torch.equal(got.candidates, base.candidates)
+    assert not got.pilot_traced.any() and torch.equal(got.irradiance, base.irradiance)
 
 
 def test_two_window_room_lamp_and_windows() -> None:

@@ -89,17 +89,21 @@ def gather_tiles(
 
 def _pilot(
     scene: Scene | None, normals: torch.Tensor, origins: torch.Tensor, sampler: AffinitySampler, rows: torch.Tensor, ids: torch.Tensor | None,
-    sequence: str, seed: int, count: int,
+    sequence: str, seed: int, count: int, settled: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """A pilot for the tile ``rows`` (share="pilot"): ``count`` candidates a point of the base
     sampler from an independent stream, traced; their visibility fills the groups' maps only.
-    Returns the rays (R,) int64 it traced per point."""
+    Points ``settled`` (R,) bool from the start (their whole share group: nothing can occlude
+    them) get none: nobody reads their group's map. Returns the rays (R,) int64 it traced per
+    point."""
     R = len(rows)
     pid = rows if ids is None else ids[rows]
     u = make_sequence(sequence, sampler.dims, seed ^ SHARE_PILOT_SEED).sample(pid, torch.zeros(R, dtype=torch.int64), count).reshape(-1, sampler.dims)
     rec = sampler.base.sample(u, normals[rows, None].expand(R, count, 3).reshape(-1, 3))
     slots = torch.arange(R).repeat_interleave(count)
     weight = torch.where(rec.weight > 0, rec.weight, 0.0)
+    if settled is not None:
+        weight = torch.where(settled.repeat_interleave(count), 0.0, weight)
     idx, counts = traced_rays(weight, R, dark_rays(scene, rec.Le))
     L, w = shade(scene, idx, traced_origins(origins[rows], counts), traced_directions(rec.wi, idx), rec.Le.clone(), weight)  # (rec.Le stays the prediction)
     kept = DirectionSample(rec.wi[idx], rec.pdf[idx], rec.weight[idx], rec.Le[idx], None if rec.pixel is None else rec.pixel[idx])
@@ -199,7 +203,7 @@ def gather_rounds(
                         rule.settle_unoccludable(free[rows])
                 pilot_traced = 0
                 if rule is not None and share and rule.pilot:
-                    pilot_traced = _pilot(scene, normals, origins, sampler, rows, ids, sequence, seed, rule.pilot)
+                    pilot_traced = _pilot(scene, normals, origins, sampler, rows, ids, sequence, seed, rule.pilot, None if free is None else free[rows])
                 done = torch.zeros(R, dtype=torch.int64)
                 n_traced = torch.zeros(R, dtype=torch.int64)
                 goal, limit = target[rows], cap[rows]

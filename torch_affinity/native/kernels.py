@@ -1454,7 +1454,7 @@ def run_groups(
                     gtot[s, 1] = 0.0
             if pilot_K > 0:  # settled slots (a = 1) drawing from the pilot's stream into scratch sums
                 for g in range(G):
-                    pilot_active[g] = True
+                    pilot_active[g] = not free[points[g]]  # (a point settled from the start teaches no one: no pilot)
                     for c in range(STATS):
                         pilot_stats[g, c] = 0.0
                     pilot_stats[g, SETTLED] = 1.0
