@@ -245,7 +245,7 @@ def test_triangle_errors_follow_tilt_and_extent() -> None:
     assert errors[0] < 1e-40 and errors[1] < 1e-7  # (a point's own offset is at least 1e-5)
     ulp = float(np.spacing(np.float32(2e3)))
     assert errors[2] == pytest.approx(OFFSET_ULPS * 2 * ulp / math.sqrt(2), rel=1e-6)
-    # The scene's largest, in one compiled pass, is the largest of these.
+    # The scene's largest is the largest of these.
     sphere = trimesh.creation.icosphere(subdivisions=3)
     sphere.apply_transform(trimesh.transformations.rotation_matrix(0.3, (1, 1, 0)))
     scene = ta.Scene.from_trimesh([sphere, trimesh.Trimesh(tilted, [[0, 1, 2]])])

@@ -84,9 +84,10 @@ def _ulp32(x: np.ndarray) -> np.ndarray:
     return (np.nextafter(m, np.float32(math.inf)) - m).astype(np.float64)
 
 
-def triangle_errors(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
+def triangle_errors(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(F,) float64 how far a point on each triangle may find the triangle's plane, as Embree
-    tests rays against it: ``OFFSET_ULPS * sum_k |n_k| ulp32(range_k)``.
+    tests rays against it: ``OFFSET_ULPS * sum_k |n_k| ulp32(range_k)`` (one compiled pass:
+    :func:`torch_affinity.native.triangles.triangle_errors`).
 
     Embree takes the float32 vertices relative to the ray origin, so along axis ``k`` the plane
     is known to about ``ulp32(max_i |v_ik - o_k|)``, at most an ulp of the triangle's extent
@@ -94,12 +95,10 @@ def triangle_errors(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1 << 1
     weighted by ``|n_k|`` (0 for a triangle normal to an axis: its vertices share that coordinate
     exactly, whatever its size). A 3000-unit triangle tilted by 45 degrees: about 0.013.
     """
+    from .native.triangles import triangle_errors as compiled
+
     out = np.empty(len(faces), np.float64)
-    for start in range(0, len(faces), chunk):
-        tri = vertices[faces[start:start + chunk]].astype(np.float64)  # (f, 3 vertices, 3)
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-        out[start:start + chunk] = OFFSET_ULPS * (np.abs(n) * _ulp32(np.ptp(tri, axis=1))).sum(1)
+    compiled(np.ascontiguousarray(vertices), np.ascontiguousarray(faces), float(OFFSET_ULPS), out)
     return out
 
 
@@ -352,11 +351,9 @@ class Scene:
 
     @functools.cached_property
     def largest_triangle_error(self) -> float:
-        """The largest :func:`triangle_errors` of the scene's triangles (computed on first use, in
-        one compiled pass): a point whose own offset is at least this needs no probe."""
-        from .native.triangles import largest_triangle_error
-
-        return float(largest_triangle_error(self.vertices, self.faces, float(OFFSET_ULPS)))
+        """The largest :func:`triangle_errors` of the scene's triangles (computed on first use):
+        a point whose own offset is at least this needs no probe."""
+        return float(triangle_errors(self.vertices, self.faces).max())
 
     def closest_hits(self, origins: np.ndarray, directions: np.ndarray, native: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """The triangle each ray (N, 3) float32 hits first, or -1, as (N,) int32, and its distance,

@@ -1,6 +1,6 @@
-"""Compiled loops over a scene's triangles: the largest error of their planes as Embree tests
-rays against them (:func:`torch_affinity.scene.triangle_errors`), one pass without temporaries
-(a 1.3 M-triangle mesh: 8 ms, against 0.5 s in numpy array operations, paid by the first
+"""Compiled loops over a scene's triangles: the error of each triangle's plane as Embree tests
+rays against it (:func:`torch_affinity.scene.triangle_errors`), one pass without temporaries
+(a 1.3 M-triangle sphere: 34 ms, against 0.62 s in numpy array operations, paid by the first
 gather of every new scene). Compiled with ``cache=True`` like the engine's kernels.
 """
 
@@ -13,10 +13,10 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def largest_triangle_error(vertices, faces, ulps):
-    """``max`` over the (F, 3) int ``faces`` of (V, 3) float32 ``vertices`` of
-    ``ulps * sum_k |n_k| ulp32(range_k)`` (``scene.triangle_errors``; 0 for degenerate ones)."""
-    best = 0.0
+def triangle_errors(vertices, faces, ulps, out):
+    """``out[f] = ulps * sum_k |n_k| ulp32(range_k)`` for each of the (F, 3) int ``faces`` of the
+    (V, 3) float ``vertices`` (their coordinates as float32; 0 for a degenerate triangle);
+    ``out``: (F,) float64 (``scene.triangle_errors``)."""
     up = np.float32(np.inf)
     for f in range(faces.shape[0]):
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
@@ -28,12 +28,10 @@ def largest_triangle_error(vertices, faces, ulps):
         nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
         norm = math.sqrt(nx * nx + ny * ny + nz * nz)
         if norm == 0.0:
+            out[f] = 0.0
             continue
         rx = np.float32(max(ax, bx, cx) - min(ax, bx, cx))
         ry = np.float32(max(ay, by, cy) - min(ay, by, cy))
         rz = np.float32(max(az, bz, cz) - min(az, bz, cz))
         e = abs(nx) / norm * np.float64(np.nextafter(rx, up) - rx) + abs(ny) / norm * np.float64(np.nextafter(ry, up) - ry)
-        e = ulps * (e + abs(nz) / norm * np.float64(np.nextafter(rz, up) - rz))
-        if e > best:
-            best = e
-    return best
+        out[f] = ulps * (e + abs(nz) / norm * np.float64(np.nextafter(rz, up) - rz))
