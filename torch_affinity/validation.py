@@ -219,7 +219,7 @@ def check_tensor(name: str, value: object) -> torch.Tensor:
         raise ValueError(f"{name} is not an array: {err}") from None
     if array.dtype == object or array.dtype.kind not in "biuf":
         raise ValueError(f"{name} must be a numeric array, got dtype {array.dtype}")
-    if array.dtype.type is np.longdouble or (array.dtype.kind == "f" and array.dtype.itemsize > 8):  # (torch has no long double)
+    if array.dtype.type is np.longdouble:  # (torch has no long double; the only float wider than double)
         raise ValueError(f"{name} has dtype {array.dtype}, which torch cannot hold: convert it to float64")
     if not array.dtype.isnative:
         array = array.astype(array.dtype.newbyteorder("="))
